@@ -40,6 +40,12 @@ the whole mip chain packed into one image (:class:`FISChain`) so that a trilinea
 two ``cv2.remap`` calls; the GGX terms that the inverse CDF gives in closed form are not
 re-evaluated (:func:`fis_specular`).
 
+In a frame (:func:`render_scene`) the sub-pixel passes of a pixel do not draw independent sample
+sets: pass p uses points [pK, (p + 1)K) of the 2-D Sobol (0, 2)-sequence (:func:`pass_sample_set`)
+under one rotation per pixel (:func:`pixel_shifts`), so each pass is a (0, m, 2)-net of K = 2^m
+points and the spp passes together a (0, m + log2 spp, 2)-net of spp·K points — stratified as one
+set, which on the bunny (16 spp × 256) lowered the noise between seeds from 1.45% to 1.13%.
+
 ``shadows`` (opt-in, ``fis`` only) — self-shadowing by the mesh, as a direct-lighting path
 tracer has it: each fis sample direction is traced (:class:`probetool.raycast.ShadowRays`,
 origin moved along the geometric normal) and an occluded sample keeps its weight in the
@@ -47,11 +53,21 @@ ratio estimator's denominator only, S = albedo·Σ w F V L / Σ w F; the diffuse
 E(n)·(Σ V L + Σ_b V_b P_b cos θ_b)/(Σ L + Σ_b P_b cos θ_b) over cosine-distributed samples and
 the split-off point sources (:func:`shadowed_irradiance_ratio`), exact when nothing is
 occluded and in a furnace; each point source gets one shadow ray per hit.
+
+A pre-filtered tap averages the radiance over the sample's whole footprint Ω_s, but one ray only
+says whether its centre is visible: a visible sample next to an occluder would also collect the
+light from behind the occluder's edge (a systematic leak that grows with the footprint, i.e. as
+the sample count falls: on the Stanford bunny under courtyard.exr it made the darkest tenth of
+the pixels 9% too bright at 256 samples, 34% at 64, against Mitsuba). So visibility is traced
+first, and the taps of visible samples that have an occluded neighbour in the sample set (their
+footprint cells touch, :func:`shadow_edge_samples`) are read :data:`SHADOW_EDGE_SHARPENING` lod
+steps sharper; all other taps keep their footprint, and nothing changes where no sample is occluded.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import functools
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -68,14 +84,20 @@ MIN_NDOTV = 1e-4
 FIS_LOD_BIAS = -1.0
 """Source lod = ½·log2(Ω_s/Ω_p) + bias. −1 (half the blur radius of the unbiased lod: bilinear and
 box mips already widen each tap) measured best against Mitsuba over bias ∈ {+1, 0, −0.5, −1, −1.5}."""
-FIS_PASS_SEED_STEP = 7919
-"""Seed offset between the sub-pixel passes of :func:`render_scene` (independent fis rotations per pass)."""
 IRRADIANCE_SIZE = 32
 """Face size of the exact irradiance cube (irradiance is smooth: bilinear at 32² is within ~0.2%)."""
 IRRADIANCE_SOURCE_SIZE = 64
 """The mirror level is box-filtered to at most this face size before the cosine convolution."""
 FIS_MAX_POINT_SOURCES = 256
 """At most this many bright texels are split off and shaded exactly as point lights in ``fis``."""
+SHADOW_EDGE_NEIGHBOURS = 16
+"""With shadows, a visible sample whose footprint may straddle an occluder's edge is one with an
+occluded sample among its this many nearest neighbours in the sample set (:func:`shadow_edge_samples`)."""
+SHADOW_EDGE_SHARPENING = 2.0
+"""Lod steps such an edge sample's pre-filtered tap is sharpened by (blur radius ÷ 4). With 2 the leak
+past a wall's edge (tests/test_render_fis.py) is ≤ 1.6% at 64 samples and ≤ 0.6% at 256 for roughness
+0.35…0.9 (it was 9…45% and 2.5…10%); 1 step leaves 2…11% at 64 samples. (On the bunny against Mitsuba
+1 step is 0.1–0.2 points better at 16 spp, from less noise; correctness first.)"""
 
 DFGFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(n·v, roughness) → (…, 2) split-sum terms (A, B)."""
@@ -323,12 +345,13 @@ class ProbeSampler:
 
 def shade(surface: SurfaceSample, view: np.ndarray, probe: ProbeSampler, options: ShadingOptions,
           specular_occlusion: np.ndarray | None = None, ambient_occlusion: np.ndarray | None = None,
-          shadows: ShadowRays | None = None) -> ShadingResult:
+          shadows: ShadowRays | None = None, pixel: np.ndarray | None = None, sample_pass: int = 0) -> ShadingResult:
     """Outgoing radiance (hits, 3) of each surface sample toward the viewer (module formulas).
 
     With ``options.shadows`` the ``shadows`` rays (one origin per surface sample) shadow the
     specular samples and point sources (:func:`fis_specular`) and scale E(n) by
-    :func:`shadowed_irradiance_ratio`."""
+    :func:`shadowed_irradiance_ratio`. ``pixel`` (one id per surface sample) and ``sample_pass``
+    (the sub-pixel pass) make the passes of a pixel strata of one sample sequence (module notes)."""
     if options.specular not in SPECULAR_MODES:
         raise InputError(f"unknown specular mode '{options.specular}' (use {' or '.join(SPECULAR_MODES)})")
     if options.shadows:
@@ -352,12 +375,13 @@ def shade(surface: SurfaceSample, view: np.ndarray, probe: ProbeSampler, options
         refl = 2.0 * nv[:, None] * n - view
         spec = probe.prefiltered(refl, r) * albedo * comp
     else:
-        spec = fis_specular(n, view, r, f0, albedo, probe, options.fis_samples, options.seed, shadows=shadows) * comp
+        spec = fis_specular(n, view, r, f0, albedo, probe, options.fis_samples, options.seed, shadows=shadows,
+                            pixel=pixel, sample_pass=sample_pass) * comp
     k_d = 1.0 - albedo * comp
     irradiance = probe.exact_irradiance(n) if options.diffuse_source() == "exact" else probe.irradiance(n)
     if shadows is not None:
         irradiance = irradiance * shadowed_irradiance_ratio(n, probe, shadows, options.shadow_diffuse_samples,
-                                                            options.seed)
+                                                            options.seed, pixel=pixel, sample_pass=sample_pass)
     diffuse = c_diff * k_d * irradiance / np.pi
     occ = surface.occlusion[:, None]
     diffuse = diffuse * occ
@@ -488,7 +512,8 @@ def parallel_blocks(function: Callable[[slice], None], count: int, block: int, w
 
 def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.ndarray, albedo: np.ndarray,
                  probe: ProbeSampler, samples: int = 256, seed: int | None = 7, lod_bias: float = FIS_LOD_BIAS,
-                 workers: int | None = None, shadows: ShadowRays | None = None) -> np.ndarray:
+                 workers: int | None = None, shadows: ShadowRays | None = None, pixel: np.ndarray | None = None,
+                 sample_pass: int = 0) -> np.ndarray:
     """∫ L(l) f_spec(v, l) (n·l) dl by filtered importance sampling (module notes): (hits, 3).
 
     Ratio estimator: the directional albedo F0·A + B comes from the LUT (exact, noise-free)
@@ -497,6 +522,9 @@ def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.
 
     Per pixel the K Hammersley points are Cranley–Patterson rotated (``seed``; None: the same
     set everywhere); the azimuthal shift is applied as a rotation of the tangent frame. With
+    ``pixel`` ids (one per row) the points are instead the Sobol block of ``sample_pass``
+    (:func:`pass_sample_set`) under the pixel's own rotation (:func:`pixel_shifts`), so that the
+    sub-pixel passes of a pixel are strata of one (0, 2)-sequence (module notes). With
     q = 1 + (α² − 1)u₁ the GGX inverse CDF gives cos²θ_h = (1 − u₁)/q, sin²θ_h = α²u₁/q and
     D(h) = q²/(πα²) in closed form, so the source lod
     ½·log2(Ω_s/Ω_p) + bias with Ω_s = 1/(K pdf(l)) = 4πα²(v·h)/(K q² cos θ_h) costs one log2
@@ -507,23 +535,26 @@ def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.
     With ``shadows`` each sample direction l_i is traced (all rays of a block in one Embree
     call) and S = albedo · Σ w_i F_i V_i L_i / Σ w_i F_i: an occluded sample adds no radiance
     but keeps its share of the albedo in the denominator, so an unoccluded pixel is unchanged
-    and a fully occluded one is black. Point sources get one shadow ray per (hit, source).
+    and a fully occluded one is black. The rays are traced before the lookups, and a visible
+    sample with an occluded neighbour (:func:`shadow_edge_samples`) reads its tap
+    :data:`SHADOW_EDGE_SHARPENING` lod steps sharper, so its footprint does not reach past the
+    occluder's edge (module notes). Point sources get one shadow ray per (hit, source).
     """
     chain, bright = probe.mirror_chain()
     n = np.asarray(n, dtype=np.float64)
     view = np.asarray(view, dtype=np.float64)
     count = len(n)
     k = int(samples)
-    u = brdf.hammersley(k)
-    shifts = (np.zeros((count, 2)) if seed is None else np.random.default_rng(seed).random((count, 2)))
+    u, shifts, neighbour_table = _sample_plan(k, count, seed, pixel, sample_pass, stream=0)
     phi = 2.0 * np.pi * u[:, 1]
     cos_phi, sin_phi = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
     lod_offset = 0.5 * np.log2(4.0 * np.pi / (k * chain.texel_solid_angle)) + lod_bias
+    neighbours = neighbour_table() if shadows is not None else None
     out = np.empty((count, 3))
 
     def block(sl: slice) -> None:
         out[sl] = _fis_block(n[sl], view[sl], roughness[sl], f0[sl], albedo[sl], shifts[sl], u[:, 0], cos_phi,
-                             sin_phi, lod_offset, chain, None if shadows is None else shadows.subset(sl))
+                             sin_phi, lod_offset, chain, None if shadows is None else shadows.subset(sl), neighbours)
 
     parallel_blocks(block, count, max(1, FIS_BLOCK_SAMPLES // k), workers)
     if bright is not None:
@@ -533,7 +564,7 @@ def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.
 
 
 def _fis_block(n, view, roughness, f0, albedo, shifts, u1_base, cos_phi, sin_phi, lod_offset: float,
-               chain: FISChain, shadows: ShadowRays | None = None) -> np.ndarray:
+               chain: FISChain, shadows: ShadowRays | None = None, neighbours: np.ndarray | None = None) -> np.ndarray:
     """:func:`fis_specular` for one block of P pixels (all K samples), float32 inside: (P, 3).
 
     Written for numpy's fast paths: (P, K) arrays with per-pixel (P, 1) factors, masks
@@ -575,6 +606,12 @@ def _fis_block(n, view, roughness, f0, albedo, shifts, u1_base, cos_phi, sin_phi
     lx = two_vh * hx - vx
     ly = two_vh * hy - vy
     components = [lx * column(t[:, c]) + ly * column(b[:, c]) + nl * column(n[:, c]) for c in range(3)]
+    visibility = None
+    if shadows is not None:
+        traced = w > 0
+        visibility = shadows.visibility(np.stack(components, axis=-1), mask=traced)
+        if neighbours is not None:
+            lod -= f32(SHADOW_EDGE_SHARPENING) * shadow_edge_samples(visibility > 0, traced, neighbours)
     tap_lo, tap_hi, frac = chain.taps(*(c.reshape(-1) for c in components), lod.reshape(-1))
     frac = frac.reshape(p, k)
     fc = one - vhc
@@ -583,9 +620,8 @@ def _fis_block(n, view, roughness, f0, albedo, shifts, u1_base, cos_phi, sin_phi
     np.multiply(w, one - fc, out=weights[:, 0])  # the F0 part of F = F0 (1 − Fc) + Fc
     np.multiply(w, fc, out=weights[:, 1])
     totals = weights.sum(axis=2, dtype=np.float64)
-    if shadows is not None:
-        directions = np.stack(components, axis=-1)
-        weights *= shadows.visibility(directions, mask=w > 0)[:, None, :]
+    if visibility is not None:
+        weights *= visibility[:, None, :]
     sums = np.matmul(weights * (one - frac)[:, None, :], tap_lo.reshape(p, k, 4))
     sums += np.matmul(weights * frac[:, None, :], tap_hi.reshape(p, k, 4))
     sums = sums[..., :3].astype(np.float64)
@@ -639,13 +675,117 @@ def _point_visibility(shadows: ShadowRays, directions: np.ndarray, mask: np.ndar
     return shadows.visibility(d, mask=mask).astype(np.float64)
 
 
+def sobol_2d(index) -> np.ndarray:
+    """Points (N, 2) in [0, 1)² of the 2-D Sobol (0, 2)-sequence at integer indices: x = Φ₂(i), the
+    base-2 radical inverse, y = the second Sobol coordinate, whose generator matrix is Pascal's
+    triangle mod 2 (Sobol' 1967; Kollig & Keller 2002). Every block of 2^m points starting at a
+    multiple of 2^m is a (0, m, 2)-net: each elementary interval of area 2^−m holds one point."""
+    i = np.asarray(index, dtype=np.uint64).ravel()
+    x = np.zeros_like(i)
+    y = np.zeros_like(i)
+    v = np.uint64(1 << 31)
+    for bit in range(32):
+        on = ((i >> np.uint64(bit)) & np.uint64(1)).astype(bool)
+        x |= np.where(on, np.uint64(1 << (31 - bit)), np.uint64(0))
+        y ^= np.where(on, v, np.uint64(0))
+        v ^= v >> np.uint64(1)
+    return np.stack([x, y], axis=-1).astype(np.float64) / 2.0 ** 32
+
+
+@functools.lru_cache(maxsize=64)
+def pass_sample_set(count: int, sample_pass: int = 0) -> np.ndarray:
+    """The K = ``count`` 2-D sample points of sub-pixel pass ``sample_pass``: points [pK, (p + 1)K) of
+    :func:`sobol_2d` (read-only). For K = 2^m each pass is a (0, m, 2)-net and passes 0…S − 1 together
+    the first S·K points of the sequence."""
+    points = sobol_2d(np.arange(sample_pass * count, (sample_pass + 1) * count))
+    points.setflags(write=False)
+    return points
+
+
+def pixel_shifts(pixel, seed: int, stream: int = 0) -> np.ndarray:
+    """Cranley–Patterson shifts (P, 2) in [0, 1)² that depend only on (pixel id, seed, stream): the same
+    rotation for every sub-pixel pass of a pixel (SplitMix64 hashing, Steele et al. 2014)."""
+    def mix(z):
+        z = z + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+    key = mix(np.array([(int(seed) & 0xFFFFFFFF) | ((int(stream) & 0xFFFF) << 32)], dtype=np.uint64))
+    ids = np.asarray(pixel, dtype=np.uint64).ravel()
+    first = mix(ids * np.uint64(2) ^ key)
+    second = mix(ids * np.uint64(2) + np.uint64(1) ^ key)
+    bits = np.stack([first, second], axis=-1) >> np.uint64(11)  # 53 bits: exact in float64, < 1
+    return bits.astype(np.float64) * 2.0 ** -53
+
+
+def _sample_plan(count: int, n: int, seed: int | None, pixel, sample_pass: int, stream: int):
+    """(points (K, 2), shifts (n, 2), neighbour table) of one fis/irradiance call: the pass's Sobol block
+    with per-pixel shifts when ``pixel`` ids are given, else the Hammersley set with shifts drawn per row."""
+    if pixel is None:
+        points = brdf.hammersley(count)
+        if seed is None:
+            shifts = np.zeros((n, 2))
+        else:
+            shifts = np.random.default_rng(int(seed) if stream == 0 else (int(seed), stream)).random((n, 2))
+        return points, shifts, lambda: _hammersley_neighbours(count)
+    points = pass_sample_set(count, int(sample_pass))
+    shifts = np.zeros((n, 2)) if seed is None else pixel_shifts(pixel, seed, stream)
+    return points, shifts, lambda: _pass_neighbours(count, int(sample_pass))
+
+
+@functools.lru_cache(maxsize=64)
+def _pass_neighbours(count: int, sample_pass: int) -> np.ndarray:
+    table = point_set_neighbours(pass_sample_set(count, sample_pass))
+    table.setflags(write=False)
+    return table
+
+
+def point_set_neighbours(points: np.ndarray, count: int = SHADOW_EDGE_NEIGHBOURS) -> np.ndarray:
+    """Indices (K, m) of each point's m = min(count, K − 1) nearest other points of a 2-D point set
+    in [0, 1)² on the unit torus. A Cranley–Patterson rotation is a shift on the torus, so the
+    neighbours of the rotated set are the same indices: one table serves every pixel."""
+    points = np.asarray(points, dtype=np.float64)
+    k = len(points)
+    m = max(0, min(int(count), k - 1))
+    out = np.empty((k, m), dtype=np.int64)
+    if m == 0:
+        return out
+    for start in range(0, k, 256):
+        rows = points[start:start + 256]
+        d = np.abs(rows[:, None, :] - points[None, :, :])
+        d = np.minimum(d, 1.0 - d)
+        dist = np.einsum("ikc,ikc->ik", d, d)
+        dist[np.arange(len(rows)), np.arange(start, start + len(rows))] = np.inf
+        out[start:start + len(rows)] = np.argpartition(dist, m - 1, axis=1)[:, :m]
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _hammersley_neighbours(count: int) -> np.ndarray:
+    table = point_set_neighbours(brdf.hammersley(count))
+    table.setflags(write=False)
+    return table
+
+
+def shadow_edge_samples(visible: np.ndarray, traced: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(P, K) bool: the samples that are visible and have a traced, occluded sample among their
+    ``neighbours`` ((K, m) indices into the sample set): their footprint straddles an occluder's edge."""
+    visible = np.asarray(visible, dtype=bool)
+    if neighbours.shape[1] == 0:
+        return np.zeros_like(visible)
+    blocked = np.asarray(traced, dtype=bool) & ~visible
+    return visible & blocked[:, neighbours].any(axis=2)
+
+
 SHADOW_BLOCK_SAMPLES = 1 << 16
 """Samples per work unit of :func:`shadowed_irradiance_ratio`."""
 
 
 def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: ShadowRays, samples: int = 64,
                               seed: int | None = 7, lod_bias: float = FIS_LOD_BIAS,
-                              workers: int | None = None) -> np.ndarray:
+                              workers: int | None = None, pixel: np.ndarray | None = None,
+                              sample_pass: int = 0) -> np.ndarray:
     """The shadowed fraction of E(n), per channel: (hits, 3) in [0, 1], 1 where nothing is occluded.
 
     E(n) = ∫ L(l)(n·l)⁺ dl splits into the smooth mirror level of :meth:`ProbeSampler.mirror_chain`
@@ -658,13 +798,16 @@ def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: Shado
 
     a ratio estimator: multiplied into the exact (or SH) irradiance it reproduces it exactly when
     every ray escapes, and in a constant environment it is the cosine-weighted visible fraction.
+    Visible samples with an occluded neighbour read their taps :data:`SHADOW_EDGE_SHARPENING` lod
+    steps sharper (both sums use the same taps), as in :func:`fis_specular`; ``pixel`` and
+    ``sample_pass`` stratify the passes of a pixel as there.
     """
     chain, bright = probe.mirror_chain()
     n = np.asarray(n, dtype=np.float64)
     count, k = len(n), max(1, int(samples))
-    u = brdf.hammersley(k)
-    shifts = np.zeros((count, 2)) if seed is None else np.random.default_rng((int(seed), 0x5AD0)).random((count, 2))
+    u, shifts, neighbour_table = _sample_plan(k, count, seed, pixel, sample_pass, stream=0x5AD0)
     lod_offset = 0.5 * np.log2(np.pi / (k * chain.texel_solid_angle)) + lod_bias
+    neighbours = neighbour_table()
     if bright is not None:
         light_dirs, light_power = _point_lights(bright)
         light_power = light_power[:, :3]
@@ -679,9 +822,11 @@ def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: Shado
         t, b = brdf.tangent_frame(nn)
         dirs = (t[:, None] * (radius * np.cos(phi))[..., None] + b[:, None] * (radius * np.sin(phi))[..., None]
                 + nn[:, None] * cos_t[..., None])
+        vis = shadows.subset(sl).visibility(dirs)
         lod = 0.5 * np.log2(1.0 / np.maximum(cos_t, 1e-6)) + lod_offset
+        lod -= SHADOW_EDGE_SHARPENING * shadow_edge_samples(vis > 0, np.ones(vis.shape, dtype=bool), neighbours)
         radiance = chain.sample(dirs.reshape(-1, 3), lod.reshape(-1)).astype(np.float64)[:, :3].reshape(len(nn), k, 3)
-        vis = shadows.subset(sl).visibility(dirs).astype(np.float64)
+        vis = vis.astype(np.float64)
         total = radiance.sum(axis=1) * (np.pi / k)
         seen = (radiance * vis[..., None]).sum(axis=1) * (np.pi / k)
         if bright is not None:
@@ -794,11 +939,9 @@ def render_scene(scene: Scene, camera, probe: ProbeSampler, settings: RenderSett
                 so = specular_occlusion_traced(caster, gb, surface, settings.specular_occlusion_samples, seed=202 + k)
                 timings["occlusion"] += time.perf_counter() - t
             t = time.perf_counter()
-            # Each sub-pixel pass rotates the fis samples differently, so spp also averages their noise.
-            seed = settings.shading.seed
-            options = replace(settings.shading, seed=None if seed is None else seed + FIS_PASS_SEED_STEP * k)
-            shaded = shade(surface, gb.view, probe, options, specular_occlusion=so, ambient_occlusion=ao,
-                           shadows=shadow_rays)
+            # Pass k shades with the k-th block of the pixel's sample sequence: the passes are strata.
+            shaded = shade(surface, gb.view, probe, settings.shading, specular_occlusion=so, ambient_occlusion=ao,
+                           shadows=shadow_rays, pixel=gb.index, sample_pass=k)
             timings["shading"] += time.perf_counter() - t
             total[gb.index] += shaded.radiance
             coverage[gb.index] += 1.0

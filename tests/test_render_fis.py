@@ -438,7 +438,9 @@ def test_unoccluded_floor_with_shadows_equals_without():
 def test_unoccluded_sphere_render_with_shadows_matches_without():
     # A convex sphere casts no shadow on itself; the only difference is samples between the
     # smooth shading normal's and the flat facet's horizons, which count as occluded (as a path
-    # tracer's ray would hit the surface): mean relative difference < 0.2% at 1280 faces.
+    # tracer's ray would hit the surface): mean relative difference < 0.2% at 1280 faces. Their
+    # visible neighbours read sharpened taps (shadow-edge rule), which may see a little more than
+    # the blurred tap (measured: at most 1.8%, in 18 of 1024 pixels): no pixel brighter by > 5%.
     sc = scenemod.uv_sphere_scene(subdivisions=3, material=scenemod.Material(
         base_color=np.array([0.9, 0.6, 0.3]), metallic=0.0, roughness=0.4))
     probe, _ = probe_of(sun_sky)
@@ -451,7 +453,7 @@ def test_unoccluded_sphere_render_with_shadows_matches_without():
     mask = images[0].radiance.sum(axis=2) > 0
     rel = np.abs(images[1].radiance - images[0].radiance)[mask].sum(axis=1) / images[0].radiance[mask].sum(axis=1)
     assert rel.mean() < 2e-3
-    assert np.all(images[1].radiance <= images[0].radiance * (1 + 1e-6) + 1e-9)
+    assert np.all(images[1].radiance <= images[0].radiance * (1 + 5e-2) + 1e-9)
 
 
 def test_shadows_are_deterministic_across_thread_counts():
@@ -523,9 +525,12 @@ def test_cli_render_with_shadows_end_to_end(tmp_path):
         summary = json.loads(result.stdout)
         assert summary["shadows"] is bool(flag)
         outputs[bool(flag)] = read_image(out).pixels
-    # The grid's spheres barely shadow each other: the shadowed render is never brighter, and close.
+    # The grid's spheres barely shadow each other: the shadowed render is darker on average, and
+    # close. Per pixel it may be brighter where a visible sample next to an occluded one reads its
+    # tap sharper (shadow-edge rule) and sees detail the wide 16/32-sample footprints average away.
     lit, shadowed = outputs[False], outputs[True]
-    assert np.all(shadowed <= lit + 1e-6 * (1 + lit)) and np.mean(np.abs(shadowed - lit)) < 0.05 * np.mean(lit)
+    assert np.mean(shadowed) < np.mean(lit) and np.mean(np.abs(shadowed - lit)) < 0.05 * np.mean(lit)
+    assert np.all(shadowed <= 1.25 * lit + 1e-6)
 
 
 @functools.lru_cache(maxsize=1)
@@ -545,3 +550,200 @@ def test_shadow_ratio_is_scale_free_and_bounded(scale):
     ratio = shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=64)
     assert np.all(np.isfinite(ratio)) and ratio.min() >= 0.0 and ratio.max() <= 1.0
     np.testing.assert_allclose(ratio, reference, rtol=1e-5, atol=1e-6)
+
+
+# A floor point next to a tall wall (the plane x = 0) under an environment that is bright only
+# behind the wall, starting WALL_GAP_DEG past its edge: every visible direction (d_x > 0) sees the
+# dark part, so no unfiltered lookup can reach the bright part, but a pre-filtered tap of a visible
+# sample whose footprint straddles the wall's edge does — the leak that made the bunny's concave,
+# self-shadowed pixels too bright against Mitsuba.
+
+WALL_GAP_DEG, WALL_DARK, WALL_BRIGHT = 6.0, 0.05, 1.0
+
+
+def behind_the_wall_env(d):
+    bright = d[..., 0:1] < -np.sin(np.radians(WALL_GAP_DEG))
+    return np.broadcast_to(WALL_DARK + (WALL_BRIGHT - WALL_DARK) * bright, d.shape[:-1] + (3,)) * np.ones(3)
+
+
+@functools.lru_cache(maxsize=1)
+def wall_case(copies=512, size=64):
+    """Probe, its faces and the shadow rays of ``copies`` copies of the floor point (0.3, 0, 0) beside a
+    200-high wall at x = 0 (each copy gets its own sample rotation, so their mean is the expectation)."""
+    h = 200.0
+    v = np.array([[-h, 0, -h], [h, 0, -h], [h, 0, h], [-h, 0, h], [0, 0, -h], [0, h, -h], [0, h, h], [0, 0, h]], float)
+    n = np.array([[0, 1, 0]] * 4 + [[1, 0, 0]] * 4, dtype=float)
+    sc = scenemod.Scene(vertices=v, faces=np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7]]), normals=n,
+                        materials=[scenemod.Material()], face_material=np.zeros(4, dtype=np.int32))
+    probe, faces = probe_of(behind_the_wall_env, size=size)
+    assert probe.mirror_chain()[1] is None  # nothing split off: every bit of light goes through the taps
+    position = np.tile([0.3, 0.0, 0.0], (copies, 1))
+    ng = np.tile([0.0, 1.0, 0.0], (copies, 1))
+    return probe, faces, raycast.ShadowRays(raycast.RayCaster(sc), position, ng)
+
+
+def visible_texel_sum(faces, weight):
+    """Σ over 2×-supersampled cube texels of L·weight(d)·Ω over the directions the wall leaves visible (d_x > 0)."""
+    size = faces.shape[1]
+    dirs = sphere.cube_texel_directions(2 * size).reshape(-1, 3)
+    omega = np.tile(sphere.cube_texel_solid_angles(2 * size).reshape(-1), 6)
+    radiance = np.repeat(np.repeat(faces, 2, axis=1), 2, axis=2).reshape(-1, 3)[:, 0].astype(np.float64)
+    return float(np.sum(radiance * weight(dirs) * omega * (dirs[:, 0] > 0)))
+
+
+@pytest.mark.parametrize("roughness, view_deg", [(0.35, 30.0), (0.5, 60.0)])
+def test_filtered_specular_taps_do_not_leak_light_from_behind_an_occluder(roughness, view_deg, monkeypatch):
+    # The view puts the mirror direction just in front of the wall, so half the lobe is occluded.
+    # Truth: Σ L·f·(n·l)·Ω over visible texels. Mean of 512 rotations of 64 samples (its standard
+    # error ≤ 0.3%) within 3% (measured +0.6% and +1.6%); without the shadow-edge rule the taps
+    # leak +8.7% and +17% (asserted > 5%, so this test tells the two apart).
+    probe, faces, shadows = wall_case()
+    count = len(shadows)
+    t = np.radians(view_deg)
+    v1 = np.array([-0.15, np.cos(t), np.sin(t)]) / np.linalg.norm([-0.15, np.cos(t), np.sin(t)])
+    n1 = np.array([0.0, 1.0, 0.0])
+    alpha = float(brdf.alpha_from_roughness(roughness))
+
+    def brdf_cos(dirs):
+        nl = np.maximum(dirs @ n1, 0.0)
+        h = dirs + v1
+        h /= np.linalg.norm(h, axis=1, keepdims=True)
+        return brdf.ggx_d(h @ n1, alpha) * brdf.smith_visibility_height_correlated(n1 @ v1, nl, alpha) * nl
+
+    truth = visible_texel_sum(faces, brdf_cos)  # F = 1 (f0 = 1)
+    n, view, r, f0 = np.tile(n1, (count, 1)), np.tile(v1, (count, 1)), np.full(count, roughness), np.ones((count, 3))
+    ab = probe.dfg(view[:, 1], r)
+    albedo = f0 * ab[:, :1] + ab[:, 1:2]
+
+    def mean_relative_error():
+        s = shading.fis_specular(n, view, r, f0, albedo, probe, samples=64, seed=5, shadows=shadows)[:, 0]
+        return s.mean() / truth - 1.0
+
+    assert abs(mean_relative_error()) < 0.03
+    monkeypatch.setattr(shading, "SHADOW_EDGE_SHARPENING", 0.0)
+    assert mean_relative_error() > 0.05
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, -30.0])
+def test_filtered_irradiance_taps_do_not_leak_light_from_behind_an_occluder(tilt_deg, monkeypatch):
+    # The shadowed fraction of E(n) beside the wall, normal up or tilted 30° toward it: truth
+    # Σ_visible L (n·l)⁺ Ω / Σ L (n·l)⁺ Ω (0.054 and 0.018: almost all the light is behind the wall).
+    # Mean of 512 rotations of 64 cosine samples (standard error ≤ 0.4%) within 4% (measured +1.5%,
+    # +1.9%); without the shadow-edge rule +21% and +43% (asserted > 10%).
+    probe, faces, shadows = wall_case()
+    t = np.radians(tilt_deg)
+    n1 = np.array([np.sin(t), np.cos(t), 0.0])
+    n = np.tile(n1, (len(shadows), 1))
+    shadows = raycast.ShadowRays(shadows.caster, shadows.position, n)
+    cosine = lambda d: np.maximum(d @ n1, 0.0)  # noqa: E731
+    size = faces.shape[1]
+    dirs = sphere.cube_texel_directions(2 * size).reshape(-1, 3)
+    omega = np.tile(sphere.cube_texel_solid_angles(2 * size).reshape(-1), 6)
+    radiance = np.repeat(np.repeat(faces, 2, axis=1), 2, axis=2).reshape(-1, 3)[:, 0].astype(np.float64)
+    truth = visible_texel_sum(faces, cosine) / float(np.sum(radiance * cosine(dirs) * omega))
+
+    def mean_relative_error():
+        return shading.shadowed_irradiance_ratio(n, probe, shadows, samples=64, seed=5)[:, 0].mean() / truth - 1.0
+
+    assert abs(mean_relative_error()) < 0.04
+    monkeypatch.setattr(shading, "SHADOW_EDGE_SHARPENING", 0.0)
+    assert mean_relative_error() > 0.10
+
+
+def test_point_set_neighbours_are_the_nearest_on_the_torus_and_shift_invariant():
+    # Brute force over all pairs (toroidal distance) for a Hammersley set; a Cranley–Patterson shift
+    # keeps every neighbour distance (the table is valid for every pixel's rotation).
+    u = brdf.hammersley(64)
+    table = shading.point_set_neighbours(u, 6)
+    d = np.abs(u[:, None] - u[None])
+    dist = np.sqrt((np.minimum(d, 1 - d) ** 2).sum(-1))
+    np.fill_diagonal(dist, np.inf)
+    np.testing.assert_allclose(np.sort(dist[np.arange(64)[:, None], table], axis=1), np.sort(dist, axis=1)[:, :6])
+    shifted = np.mod(u + [0.37, 0.81], 1.0)
+    ds = np.abs(shifted[:, None] - shifted[None])
+    ds = np.sqrt((np.minimum(ds, 1 - ds) ** 2).sum(-1))
+    np.testing.assert_allclose(ds[np.arange(64)[:, None], table], dist[np.arange(64)[:, None], table], atol=1e-12)
+    assert shading.point_set_neighbours(u[:1]).shape == (1, 0) and shading.point_set_neighbours(u[:3]).shape == (3, 2)
+    # Edge samples: visible with a traced, occluded neighbour; untraced neighbours do not count.
+    visible = np.array([[True, True, False, True]])
+    traced = np.array([[True, True, True, False]])
+    nbrs = np.array([[1], [2], [0], [2]])
+    np.testing.assert_array_equal(shading.shadow_edge_samples(visible, traced, nbrs), [[False, True, False, True]])
+
+
+# ----------------------------------------------------------------------------- sub-pixel passes as strata
+
+
+def is_02_net(points, m):
+    """Whether 2^m points form a (0, m, 2)-net in base 2: every elementary interval
+    [a/2^p, (a+1)/2^p) × [b/2^q, (b+1)/2^q) with p + q = m holds exactly one point."""
+    for p in range(m + 1):
+        cells = np.floor(points[:, 0] * 2 ** p).astype(np.int64) * 2 ** (m - p) + np.floor(points[:, 1] * 2 ** (m - p))
+        if len(np.unique(cells)) != len(points):
+            return False
+    return True
+
+
+def test_pass_sample_sets_are_nets_that_together_form_a_bigger_net():
+    blocks = [shading.pass_sample_set(64, k) for k in range(4)]
+    assert all(is_02_net(b, 6) for b in blocks)
+    union = np.concatenate(blocks)
+    np.testing.assert_array_equal(union, shading.pass_sample_set(256, 0))
+    assert is_02_net(union, 8)
+    assert not is_02_net(np.random.default_rng(0).random((256, 2)), 8)  # the checker can fail
+    assert not shading.pass_sample_set(64, 0).flags.writeable
+
+
+def test_pixel_shifts_depend_only_on_the_pixel_seed_and_stream():
+    ids = np.array([5, 17, 123456789, 0])
+    a = shading.pixel_shifts(ids, 7)
+    np.testing.assert_array_equal(shading.pixel_shifts(ids[::-1], 7), a[::-1])  # no dependence on order or company
+    np.testing.assert_array_equal(shading.pixel_shifts(ids[1:2], 7), a[1:2])
+    assert a.shape == (4, 2) and a.min() >= 0.0 and a.max() < 1.0
+    assert not np.any(shading.pixel_shifts(ids, 8) == a) and not np.any(shading.pixel_shifts(ids, 7, 1) == a)
+    many = shading.pixel_shifts(np.arange(20000), 3)
+    assert abs(many.mean() - 0.5) < 0.01 and abs(np.corrcoef(many.T)[0, 1]) < 0.03  # uniform-looking, uncorrelated
+
+
+@pytest.mark.parametrize("roughness, n_dot_v", [(0.3, 0.7), (0.6, 0.4)])
+def test_sub_pixel_passes_average_as_strata_of_one_sequence(roughness, n_dot_v):
+    # 256 pixels that all see the same point (flat n, fixed v) under the spot lamps: 16 passes of 16
+    # samples each. As strata of one sequence under the pixel's own rotation the passes' mean has an
+    # rms error against the brute-force texel sum of 0.69% / 1.22%; as 16 independently rotated sets
+    # (the previous renderer) 1.87% / 3.35%. Asserted: less than half, and under 1% / 1.6%.
+    probe, faces = probe_of(spots, size=32)
+    count, passes, k = 256, 16, 16
+    n1, v1 = np.array([0.0, 1.0, 0.0]), np.array([np.sqrt(1.0 - n_dot_v ** 2), n_dot_v, 0.0])
+    truth = exact_specular(faces, n1[None], v1[None], roughness, np.ones(3))[0, 0]
+    n, v, r, f0 = np.tile(n1, (count, 1)), np.tile(v1, (count, 1)), np.full(count, roughness), np.ones((count, 3))
+    ab = probe.dfg(v[:, 1], r)
+    albedo = f0 * ab[:, :1] + ab[:, 1:2]
+    ids = np.arange(count) * 7 + 3
+    strata = np.mean([shading.fis_specular(n, v, r, f0, albedo, probe, k, pixel=ids, sample_pass=p)[:, 0]
+                      for p in range(passes)], axis=0)
+    independent = np.mean([shading.fis_specular(n, v, r, f0, albedo, probe, k, seed=7 + 7919 * p)[:, 0]
+                           for p in range(passes)], axis=0)
+    rms = lambda x: float(np.sqrt(np.mean((x / truth - 1.0) ** 2)))  # noqa: E731
+    assert rms(strata) < 0.5 * rms(independent)
+    assert rms(strata) < (0.01 if roughness < 0.5 else 0.016)
+
+
+def test_render_scene_shades_each_sub_pixel_pass_with_its_own_block_and_the_pixel_ids(monkeypatch):
+    calls = []
+    real = shading.fis_specular
+
+    def spy(*args, **kwargs):
+        calls.append((kwargs["sample_pass"], np.array(kwargs["pixel"])))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(shading, "fis_specular", spy)
+    sc = scenemod.uv_sphere_scene(subdivisions=2)
+    from probetool import camera as cammod
+
+    c, rad = sc.bounding_sphere
+    cam = cammod.orbit_camera(c, rad, 12, 10)
+    shading.render_scene(sc, cam, furnace_probe(), shading.RenderSettings(
+        spp=4, shading=shading.ShadingOptions(specular="fis", fis_samples=16)))
+    assert [p for p, _ in calls] == [0, 1, 2, 3]
+    for _, ids in calls:  # pixel ids of the hits: within the image and distinct
+        assert ids.min() >= 0 and ids.max() < 120 and len(np.unique(ids)) == len(ids) > 20

@@ -259,15 +259,7 @@ def _run(quick: bool, out_dir: Path, scratch: Path) -> str:
         ours, alpha, secs = our_render(sc, cam, probe, "split-sum", diffuse_only=True, irradiance=irradiance)
         diffuse[label] = {**relative_errors(ours, ref["image"], interior_mask(alpha)), "noise": ref["noise"],
                           "own": _irradiance_error(probe, irradiance)}
-    if bunny.exists():
-        bsc = scenemod.load_mesh(bunny)
-        bc, br_ = bsc.bounding_sphere
-        bcam = cammod.orbit_camera(bc, br_, size, size, fov=30.0, elevation=10.0)
-        bply = write_ply(scratch / "bunny.ply", bsc.vertices, bsc.faces, bsc.normals)
-        for material in MATERIALS:
-            for r in (0.3,) if quick else (0.3, 0.9):
-                rows.append(_material_row("bunny, fis --shadows", bsc, bcam, bply, envmap, probe, material,
-                                          r, ref_spp, quick, shadows=True))
+    rows += _bunny_rows(bunny, envmap, probe, scratch, size, ref_spp, quick)
 
     lines += ["", f"Accuracy against Mitsuba 3 ({variant}, `path` max_depth 2 = direct lighting, the glTF BRDF as the "
               f"`gltf_pbr` plugin, reference = mean of two independent {ref_spp}-spp renders), {size}² images, "
@@ -286,32 +278,9 @@ def _run(quick: bool, out_dir: Path, scratch: Path) -> str:
               "sample, 64 cosine samples of the diffuse term and each split-off point source traced against the "
               "mesh); their split-sum column uses `--ao` (ambient × specular occlusion, split-sum's only "
               "occlusion), so \"split-sum own\" there mixes the two occlusion models.", "",
-              "| scene | material | r | ref noise | split-sum mean / p95 | fis mean / p95 / rMAE | fis bias | ours conv. "
-              "| split-sum own | fis, SH diffuse | s split / fis | Mitsuba spp (s) at fis's error |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    pct = lambda e: f"{100 * e['mean']:.2f}% / {100 * e['p95']:.2f}%"  # noqa: E731
-    for row in rows:
-        s_, f, c, e = row["split-sum"], row["fis"], row["converged"], row["equal"]
-        sh6 = f"{100 * row['fis-sh']['mean']:.2f}%" if "fis-sh" in row else "—"
-        lines.append(f"| {row['scene']} | {row['material']} | {row['roughness']} | {100 * row['noise']:.2f}% | "
-                     f"{pct(s_)} | {pct(f)} / {100 * f['rmae']:.2f}% | {100 * f['bias']:+.2f}% | {100 * c['mean']:.2f}% | "
-                     f"{100 * row['split-own']['mean']:.2f}% | {sh6} | {s_['seconds']:.2f} / {f['seconds']:.2f} | "
-                     f"{e['spp']} ({e['seconds']:.2f} s) |")
-    bunny = [row for row in rows if "fis-ao" in row]
-    if bunny:
-        lines += ["", "Bunny, the same `fis` with the previous occlusion approximation (`--ao`: ambient × specular "
-                  f"occlusion, 16 + 16 rays) and with `--shadows` at {4 * ACCURACY_SPP} spp (the remaining error at "
-                  f"{ACCURACY_SPP} spp is sampling noise — the pixel footprint's sub-pixel shadow and normal detail, and "
-                  "the fis samples, see \"ours conv.\" — which more sub-pixel samples average out):", "",
-                  "| material | r | fis --ao mean / p95 / rMAE | fis --shadows mean / p95 / rMAE | "
-                  f"fis --shadows at {4 * ACCURACY_SPP} spp mean / p95 / rMAE (s) |", "|---|---:|---:|---:|---:|"]
-        trio = lambda e: f"{100 * e['mean']:.2f}% / {100 * e['p95']:.2f}% / {100 * e['rmae']:.2f}%"  # noqa: E731
-        for row in bunny:
-            lines.append(f"| {row['material']} | {row['roughness']} | {trio(row['fis-ao'])} | {trio(row['fis'])} | "
-                         f"{trio(row['fis-spp'])} ({row['fis-spp']['seconds']:.2f} s) |")
-        lines += ["", f"Bunny, `fis --shadows`: worst mean error {100 * max(r['fis']['mean'] for r in bunny):.2f}% "
-                  f"at {ACCURACY_SPP} spp, {100 * max(r['fis-spp']['mean'] for r in bunny):.2f}% at "
-                  f"{4 * ACCURACY_SPP} spp (target ≤ 3%)."]
+              *TABLE_HEADER]
+    lines += [_row_line(row) for row in rows]
+    lines += _bunny_table([row for row in rows if "fis-ao" in row])
     sphere_fis = [row["fis"]["mean"] for row in rows if row["scene"] == "sphere"]
     lines += ["", f"Sphere, `fis` at default settings: worst mean error {100 * max(sphere_fis):.2f}% over "
               f"{len(sphere_fis)} material × roughness cases (target ≤ 3%).", "",
@@ -331,6 +300,76 @@ def _run(quick: bool, out_dir: Path, scratch: Path) -> str:
               f"Command: `probetool bench --only render{' --quick' if quick else ''}`", ""]
     _plot(out_dir, rows)
     return "\n".join(lines)
+
+
+TABLE_HEADER = ["| scene | material | r | ref noise | split-sum mean / p95 | fis mean / p95 / rMAE | fis bias | ours conv. "
+                "| split-sum own | fis, SH diffuse | s split / fis | Mitsuba spp (s) at fis's error |",
+                "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+
+
+def _row_line(row: dict) -> str:
+    """One row of the accuracy table."""
+    pct = lambda e: f"{100 * e['mean']:.2f}% / {100 * e['p95']:.2f}%"  # noqa: E731
+    s_, f, c, e = row["split-sum"], row["fis"], row["converged"], row["equal"]
+    sh6 = f"{100 * row['fis-sh']['mean']:.2f}%" if "fis-sh" in row else "—"
+    return (f"| {row['scene']} | {row['material']} | {row['roughness']} | {100 * row['noise']:.2f}% | "
+            f"{pct(s_)} | {pct(f)} / {100 * f['rmae']:.2f}% | {100 * f['bias']:+.2f}% | {100 * c['mean']:.2f}% | "
+            f"{100 * row['split-own']['mean']:.2f}% | {sh6} | {s_['seconds']:.2f} / {f['seconds']:.2f} | "
+            f"{e['spp']} ({e['seconds']:.2f} s) |")
+
+
+def _bunny_rows(bunny: Path, envmap: Path, probe, scratch: Path, size: int, ref_spp: int, quick: bool) -> list[dict]:
+    """The Stanford-bunny rows (``fis --shadows``; the split-sum column with ``--ao``)."""
+    from probetool import camera as cammod
+    from probetool import scene as scenemod
+
+    if not bunny.exists():
+        return []
+    bsc = scenemod.load_mesh(bunny)
+    bc, br_ = bsc.bounding_sphere
+    bcam = cammod.orbit_camera(bc, br_, size, size, fov=30.0, elevation=10.0)
+    bply = write_ply(scratch / "bunny.ply", bsc.vertices, bsc.faces, bsc.normals)
+    return [_material_row("bunny, fis --shadows", bsc, bcam, bply, envmap, probe, material, r, ref_spp, quick,
+                          shadows=True) for material in MATERIALS for r in ((0.3,) if quick else (0.3, 0.9))]
+
+
+def _bunny_table(bunny: list[dict]) -> list[str]:
+    """The bunny's second table: fis with ``--ao``, with ``--shadows``, and with ``--shadows`` at 4× the spp."""
+    if not bunny:
+        return []
+    lines = ["", "Bunny, the same `fis` with the previous occlusion approximation (`--ao`: ambient × specular "
+             f"occlusion, 16 + 16 rays) and with `--shadows` at {4 * ACCURACY_SPP} spp. The remaining error at "
+             f"{ACCURACY_SPP} spp is mostly the pixel footprint: the scanned bunny's normals and shadows vary within "
+             "a pixel at 96² (shifting our sub-pixel samples by 0.08 px doubles the 64-spp error), which "
+             f"{ACCURACY_SPP} stratified positions integrate to about 3% (measured alone as {ACCURACY_SPP} spp × 2048 "
+             "samples against 256 spp × 256); more fis samples leave it, more sub-pixel samples average it out "
+             "(\"ours conv.\" is the former):", "",
+             "| material | r | fis --ao mean / p95 / rMAE | fis --shadows mean / p95 / rMAE | "
+             f"fis --shadows at {4 * ACCURACY_SPP} spp mean / p95 / rMAE (s) |", "|---|---:|---:|---:|---:|"]
+    trio = lambda e: f"{100 * e['mean']:.2f}% / {100 * e['p95']:.2f}% / {100 * e['rmae']:.2f}%"  # noqa: E731
+    for row in bunny:
+        lines.append(f"| {row['material']} | {row['roughness']} | {trio(row['fis-ao'])} | {trio(row['fis'])} | "
+                     f"{trio(row['fis-spp'])} ({row['fis-spp']['seconds']:.2f} s) |")
+    lines += ["", f"Bunny, `fis --shadows`: worst mean error {100 * max(r['fis']['mean'] for r in bunny):.2f}% "
+              f"at {ACCURACY_SPP} spp, {100 * max(r['fis-spp']['mean'] for r in bunny):.2f}% at "
+              f"{4 * ACCURACY_SPP} spp (target ≤ 3%)."]
+    return lines
+
+
+def run_bunny(quick: bool = False) -> str:
+    """Only the bunny rows of :func:`run` (about a third of its time), as Markdown, for checking a change to
+    the shadowed path: ``python -c "from probetool.bench.render import run_bunny; print(run_bunny())"``."""
+    import tempfile
+
+    data = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+    envmap = data / "equirect" / "blender_studiolights" / "courtyard.exr"
+    bunny = data / "meshes" / "stanford_bunny" / "bun_zipper.ply"
+    if mitsuba_variant() is None or not envmap.exists() or not bunny.exists():
+        return "Mitsuba 3 or the bunny/probe data is absent: bunny rows skipped."
+    probe, _, _ = build_probe(envmap, 32 if quick else 128)
+    with tempfile.TemporaryDirectory(prefix="probetool-render-bench-") as scratch:
+        rows = _bunny_rows(bunny, envmap, probe, Path(scratch), 48 if quick else 96, 64 if quick else 4096, quick)
+    return "\n".join(TABLE_HEADER + [_row_line(row) for row in rows] + _bunny_table(rows))
 
 
 def _fis_default() -> int:
