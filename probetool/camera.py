@@ -13,6 +13,7 @@ sphere's tangent cone fills the smaller field of view, d = r / sin(fov_min / 2) 
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -88,34 +89,129 @@ class Camera:
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
 
 
-def subpixel_offsets(spp: int) -> np.ndarray:
-    """Deterministic stratified offsets in [0, 1)² for ``spp`` samples per pixel: (spp, 2).
+SUBPIXEL_SEED = 12345
+SUBPIXEL_STREAMS = (0x0FF5, 0x0FF6)
+"""Seed and hash streams (point scramble, pass shuffle) of :func:`pass_offsets`; fis uses other streams."""
 
-    ``spp`` = 1 is the pixel centre. Otherwise an a×b grid (a·b = spp, as square as
-    possible) of strata, each sample jittered inside its stratum by a fixed-seed generator,
-    so renders are reproducible.
+
+def check_spp(spp) -> int:
+    """``spp`` as an int ≥ 1, else a clear error."""
+    if isinstance(spp, bool) or int(spp) != spp or spp < 1:
+        raise InputError(f"samples per pixel must be an integer ≥ 1, got {spp}")
+    return int(spp)
+
+
+def reverse_bits32(x: np.ndarray) -> np.ndarray:
+    """Bit reversal of uint32 values."""
+    x = np.asarray(x, dtype=np.uint32)
+    for shift, mask in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF)):
+        s, m = np.uint32(shift), np.uint32(mask)
+        x = ((x >> s) & m) | ((x & m) << s)
+    return (x >> np.uint32(16)) | (x << np.uint32(16))
+
+
+def owen_scramble(bits: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Hash-based nested uniform (Owen) scramble of 32-bit fixed-point values in [0, 1), one seed each
+    (Burley 2020, "Practical Hash-based Owen Scrambling", JCGT 9(4), after Laine & Karras 2011).
+
+    On the bit-reversed value the Laine–Karras hash flips each bit by a function of the lower bits only
+    (additions and multiplications by even constants carry upward), so in the value's own order the
+    i-th binary digit is flipped by a function of the digits above it: a nested digit scramble, which
+    maps every (0, m, 2)-net to a (0, m, 2)-net and every point to a uniformly distributed one."""
+    return reverse_bits32(_laine_karras(reverse_bits32(bits), seed))
+
+
+def _laine_karras(reversed_bits, seed: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        x = np.asarray(seed, dtype=np.uint32) + np.asarray(reversed_bits, dtype=np.uint32)
+        for constant in (0x6C50B47C, 0xB82F1E52, 0xC7AFE638, 0x8D22F6E6):
+            x ^= x * np.uint32(constant)
+    return x
+
+
+def _pixel_seeds(ids: np.ndarray, seed: int) -> np.ndarray:
+    """(P, 3) uint32 scramble seeds of pixels ``ids``: x, y and the pass shuffle."""
+    from probetool.shading import pixel_shifts
+
+    to_bits = lambda u: (u * 2.0 ** 32).astype(np.uint64).astype(np.uint32)  # noqa: E731  (exact: u = k·2^−53)
+    out = np.empty((len(ids), 3), dtype=np.uint32)
+    out[:, :2] = to_bits(pixel_shifts(ids, seed, SUBPIXEL_STREAMS[0]))
+    out[:, 2] = to_bits(pixel_shifts(ids, seed, SUBPIXEL_STREAMS[1])[:, 0])
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _image_seeds(width: int, height: int, seed: int) -> np.ndarray:
+    """:func:`_pixel_seeds` of a whole image, kept for its passes (12 bytes per pixel)."""
+    seeds = _pixel_seeds(np.arange(width * height), seed)
+    seeds.setflags(write=False)
+    return seeds
+
+
+@functools.lru_cache(maxsize=16)
+def _reversed_sobol(spp: int) -> np.ndarray:
+    """Bit-reversed 32-bit coordinates (spp, 2) of the first ``spp`` Sobol points (read-only)."""
+    from probetool.shading import sobol_2d
+
+    table = reverse_bits32((sobol_2d(np.arange(spp)) * 2.0 ** 32).astype(np.uint64).astype(np.uint32))
+    table.setflags(write=False)
+    return table
+
+
+def pass_offsets(spp: int, sample_pass: int, width: int, height: int, pixels: np.ndarray | None = None,
+                 seed: int = SUBPIXEL_SEED) -> np.ndarray:
+    """Sub-pixel offsets in [0, 1)² of pass ``sample_pass`` (0 ≤ k < ``spp``): (H, W, 2), or (P, 2) for
+    the row-major pixel ids ``pixels`` (id = row·W + column).
+
+    ``spp`` = 1 is the pixel centre. Otherwise each pixel p takes the first ``spp`` points of the 2-D Sobol
+    (0, 2)-sequence (:func:`probetool.shading.sobol_2d`), Owen-scrambled with its own seeds
+    (:func:`owen_scramble`; seeds hashed from (p, ``seed``) by :func:`probetool.shading.pixel_shifts` on the
+    streams :data:`SUBPIXEL_STREAMS`, so every render is reproducible), and pass k reads point π_p(k), π_p a
+    nested random permutation of the pass order (Burley's index shuffle; for spp = 2^m). For spp = 2^m each
+    pixel's offsets are a (0, m, 2)-net — one point in every elementary interval of area 1/spp, in particular
+    in each 1/spp slab of x and of y and each cell of a 2^⌈m/2⌉ × 2^⌊m/2⌋ grid — whose scramble differs from
+    pixel to pixel, and the shuffle decorrelates the sub-pixel position from the pass's block of fis samples
+    (which the same sequence orders by pass). On the 96² Stanford-bunny benchmark (conductor r = 0.3,
+    ``fis --shadows``) this lowered the error of 16 spp against 256 spp from 3.6% (one jittered 4×4 grid in
+    every pixel) to 2.9–3.1% (docs/benchmarks/render.md).
     """
-    if spp < 1:
-        raise InputError(f"samples per pixel must be ≥ 1, got {spp}")
+    spp, k = check_spp(spp), int(sample_pass)
+    if not 0 <= k < spp:
+        raise InputError(f"sub-pixel pass {k} is outside 0…{spp - 1}")
+    ids = None if pixels is None else np.asarray(pixels, dtype=np.int64).ravel()
+    shape = (height, width, 2) if ids is None else (len(ids), 2)
     if spp == 1:
-        return np.array([[0.5, 0.5]])
-    a = int(np.floor(np.sqrt(spp)))
-    while spp % a:
-        a -= 1
-    b = spp // a
-    jj, ii = np.meshgrid(np.arange(b), np.arange(a))
-    rng = np.random.default_rng(0x5EED)
-    jitter = rng.random((spp, 2))
-    return np.stack([(jj.ravel() + jitter[:, 0]) / b, (ii.ravel() + jitter[:, 1]) / a], axis=1)
+        return np.full(shape, 0.5)
+    seeds = _image_seeds(int(width), int(height), int(seed)) if ids is None else _pixel_seeds(ids, int(seed))
+    table = _reversed_sobol(spp)
+    if spp & (spp - 1) == 0:  # the low m bits of a nested scramble of k < 2^m are a permutation of 0…2^m − 1
+        index = reverse_bits32(_laine_karras(reverse_bits32(np.uint32(k)), seeds[:, 2])) & np.uint32(spp - 1)
+        points = table[index]
+    else:
+        points = np.broadcast_to(table[k], (len(seeds), 2))
+    out = np.empty((len(seeds), 2))
+    for d in range(2):
+        out[:, d] = reverse_bits32(_laine_karras(points[:, d], seeds[:, d]))
+    out *= 2.0 ** -32
+    return out.reshape(shape)
 
 
-def primary_rays(camera: Camera, spp: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Origin (3,) and unit directions (spp, H, W, 3) of the stratified primary rays."""
-    offsets = subpixel_offsets(spp)
+def subpixel_offsets(spp: int, pixel: int = 0, seed: int = SUBPIXEL_SEED) -> np.ndarray:
+    """All ``spp`` offsets (spp, 2) of one pixel (row-major id ``pixel``), in pass order (:func:`pass_offsets`)."""
+    spp = check_spp(spp)
+    return np.stack([pass_offsets(spp, k, 1, 1, pixels=[pixel], seed=seed)[0] for k in range(spp)])
+
+
+def primary_rays(camera: Camera, spp: int = 1, seed: int = SUBPIXEL_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """Origin (3,) and unit directions (spp, H, W, 3) of the primary rays, pass k through
+    :func:`pass_offsets` (spp, k) of every pixel."""
+    spp = check_spp(spp)
     jj, ii = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
-    px = jj[None] + offsets[:, 0, None, None]
-    py = ii[None] + offsets[:, 1, None, None]
-    return camera.position.copy(), camera.ray_directions(px, py)
+    dirs = np.empty((spp, camera.height, camera.width, 3))
+    for k in range(spp):
+        offset = pass_offsets(spp, k, camera.width, camera.height, seed=seed)
+        dirs[k] = camera.ray_directions(jj + offset[..., 0], ii + offset[..., 1])
+    return camera.position.copy(), dirs
 
 
 def orbit_camera(centre: np.ndarray, radius: float, width: int, height: int, fov: float = 35.0,

@@ -73,6 +73,7 @@ from typing import Any, Callable
 import numpy as np
 
 from probetool import brdf, sh as shmod, sphere
+from probetool.camera import SUBPIXEL_SEED
 from probetool.cubemap import Cubemap, CubeAtlas, build_mip_chain
 from probetool.errors import InputError
 from probetool.raycast import GBuffer, ShadowRays, bend_toward_viewer
@@ -864,9 +865,12 @@ BACKGROUNDS = ("env", "color", "transparent")
 @dataclass
 class RenderSettings:
     """Everything about a frame that is not the scene, camera or probe. ``shading.shadows`` (traced
-    shadows in ``fis``) supersedes ``ao`` (ambient × specular occlusion), which is then not computed."""
+    shadows in ``fis``) supersedes ``ao`` (ambient × specular occlusion), which is then not computed.
+    ``subpixel_seed`` seeds the per-pixel scrambles of the sub-pixel positions
+    (:func:`probetool.camera.pass_offsets`)."""
 
     spp: int = 1
+    subpixel_seed: int = SUBPIXEL_SEED
     ao: bool = False
     ao_samples: int = 16
     specular_occlusion_samples: int = 16
@@ -894,7 +898,9 @@ class RenderResult:
 
 def render_scene(scene: Scene, camera, probe: ProbeSampler, settings: RenderSettings,
                  background: Cubemap | None = None, progress=None) -> RenderResult:
-    """Ray-cast and shade ``settings.spp`` stratified samples per pixel; average them.
+    """Ray-cast and shade ``settings.spp`` samples per pixel; average them (a box filter). Pass k casts
+    every pixel's k-th sub-pixel position (:func:`probetool.camera.pass_offsets`: an Owen-scrambled
+    Sobol net per pixel) and shades it with the k-th block of the pixel's fis sample sequence.
 
     Misses see the background: the environment cube (``background``, else the probe's
     mirror level) in the ray direction, a constant colour, or nothing (alpha 0). With
@@ -913,16 +919,17 @@ def render_scene(scene: Scene, camera, probe: ProbeSampler, settings: RenderSett
     timings["bvh"] = time.perf_counter() - t0
     h, w = camera.height, camera.width
     origin = camera.position
-    offsets = cammod.subpixel_offsets(settings.spp)
+    spp = cammod.check_spp(settings.spp)
     jj, ii = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     total = np.zeros((h * w, 3))
     coverage = np.zeros(h * w)
     env = background if background is not None else probe.specular
     env_atlas = None
     hits = 0
-    for k, (ox, oy) in enumerate(offsets):
+    for k in range(spp):
         t = time.perf_counter()
-        dirs = camera.ray_directions(jj + ox, ii + oy).reshape(-1, 3)
+        offset = cammod.pass_offsets(spp, k, w, h, seed=settings.subpixel_seed)
+        dirs = camera.ray_directions(jj + offset[..., 0], ii + offset[..., 1]).reshape(-1, 3)
         gb = raycast.trace_gbuffer(caster, origin, dirs)
         timings["raycast"] += time.perf_counter() - t
         hits += gb.hits
@@ -957,7 +964,7 @@ def render_scene(scene: Scene, camera, probe: ProbeSampler, settings: RenderSett
             total[miss] += np.asarray(settings.background_color, dtype=np.float64)
         if progress is not None:
             progress.update(1)
-    n = float(len(offsets))
+    n = float(spp)
     radiance = (total / n).reshape(h, w, 3)
     alpha = (coverage / n).reshape(h, w)
     if settings.background != "transparent":

@@ -203,6 +203,10 @@ pixel's footprint, so a 1-spp image would be compared against an anti-aliased on
 MATERIALS = {"conductor": ((1.0, 1.0, 1.0), 1.0), "dielectric": ((0.8, 0.8, 0.8), 0.0)}
 """Benchmark materials: (base colour, metallic)."""
 
+FOOTPRINT_REFERENCE_SPP = 256
+"""Sub-pixel samples of our own footprint reference on the bunny (quick: 64): ``fis --shadows`` at 16 spp
+against it is the error of integrating the pixel footprint with 16 samples (plus the fis noise of 16 passes)."""
+
 CONVERGED_SAMPLES = 1024
 """``fis`` samples of "ours converged": our own model integrated from the probe to well below
 the other errors; split-sum against it is the split-sum approximation's own error."""
@@ -264,8 +268,9 @@ def _run(quick: bool, out_dir: Path, scratch: Path) -> str:
     lines += ["", f"Accuracy against Mitsuba 3 ({variant}, `path` max_depth 2 = direct lighting, the glTF BRDF as the "
               f"`gltf_pbr` plugin, reference = mean of two independent {ref_spp}-spp renders), {size}² images, "
               f"icosphere of {len(sc.faces)} triangles, courtyard.exr, probe cube {probe.specular.size}², specular "
-              f"chain: {notes}, SH order {probe.sh.order} (the bake default); ours at {ACCURACY_SPP} stratified spp "
-              f"(both sides integrate the pixel footprint), default `fis` ({_fis_default()} samples; its diffuse "
+              f"chain: {notes}, SH order {probe.sh.order} (the bake default); ours at {ACCURACY_SPP} spp per pixel "
+              "(an Owen-scrambled Sobol net of positions; both sides integrate the pixel footprint), default "
+              f"`fis` ({_fis_default()} samples; its diffuse "
               "term uses the exact irradiance cube, split-sum's the SH, as `--diffuse auto` does). Relative "
               "luminance error per interior mesh pixel: mean and 95th percentile; rMAE = mean |Δ| / mean(reference), "
               "which dark pixels (self-occluded in Mitsuba) cannot blow up. \"ref noise\" is the "
@@ -334,26 +339,51 @@ def _bunny_rows(bunny: Path, envmap: Path, probe, scratch: Path, size: int, ref_
 
 
 def _bunny_table(bunny: list[dict]) -> list[str]:
-    """The bunny's second table: fis with ``--ao``, with ``--shadows``, and with ``--shadows`` at 4× the spp."""
+    """The bunny's second table: fis with ``--ao``; with ``--shadows`` at 16 and 64 spp, each next to its
+    footprint-only error (ours against ours at :data:`FOOTPRINT_REFERENCE_SPP` spp)."""
     if not bunny:
         return []
+    lo, hi, ref_spp = ACCURACY_SPP, 4 * ACCURACY_SPP, bunny[0]["footprint-ref"]["spp"]
     lines = ["", "Bunny, the same `fis` with the previous occlusion approximation (`--ao`: ambient × specular "
-             f"occlusion, 16 + 16 rays) and with `--shadows` at {4 * ACCURACY_SPP} spp. The remaining error at "
-             f"{ACCURACY_SPP} spp is mostly the pixel footprint: the scanned bunny's normals and shadows vary within "
-             "a pixel at 96² (shifting our sub-pixel samples by 0.08 px doubles the 64-spp error), which "
-             f"{ACCURACY_SPP} stratified positions integrate to about 3% (measured alone as {ACCURACY_SPP} spp × 2048 "
-             "samples against 256 spp × 256); more fis samples leave it, more sub-pixel samples average it out "
-             "(\"ours conv.\" is the former):", "",
-             "| material | r | fis --ao mean / p95 / rMAE | fis --shadows mean / p95 / rMAE | "
-             f"fis --shadows at {4 * ACCURACY_SPP} spp mean / p95 / rMAE (s) |", "|---|---:|---:|---:|---:|"]
+             f"occlusion, 16 + 16 rays), and `fis --shadows` at {lo} and at {hi} spp against Mitsuba, each next to "
+             f"its **footprint-only** error: ours at that spp against ours at {ref_spp} spp (same fis settings, "
+             "independent sub-pixel and fis seeds), i.e. what integrating each pixel's footprint with that many "
+             "sub-pixel samples costs by itself (plus the fis noise of that many passes), whatever the shading. "
+             "The scanned bunny's normals, depth edges and shadows vary within a pixel at this size; the "
+             "sub-pixel positions are an Owen-scrambled Sobol (0, 2)-net per pixel with a per-pixel shuffled "
+             "pass order (`camera.pass_offsets`), which lowered this footprint error at 16 spp from 3.6% (one "
+             "jittered 4×4 grid in every pixel) to 2.9–3.1% on conductor r = 0.3 (1.9% rMAE instead of 2.8%; "
+             "measured separately over fis seeds 7–9 against a 256-spp per-pixel-jittered reference):", "",
+             f"| material | r | fis --ao mean / p95 / rMAE | fis --shadows {lo} spp mean / p95 / rMAE | "
+             f"footprint-only {lo} spp mean / rMAE | fis --shadows {hi} spp mean / p95 / rMAE (s) | "
+             f"footprint-only {hi} spp mean / rMAE |", "|---|---:|---:|---:|---:|---:|---:|"]
     trio = lambda e: f"{100 * e['mean']:.2f}% / {100 * e['p95']:.2f}% / {100 * e['rmae']:.2f}%"  # noqa: E731
+    duo = lambda e: f"{100 * e['mean']:.2f}% / {100 * e['rmae']:.2f}%"  # noqa: E731
     for row in bunny:
         lines.append(f"| {row['material']} | {row['roughness']} | {trio(row['fis-ao'])} | {trio(row['fis'])} | "
-                     f"{trio(row['fis-spp'])} ({row['fis-spp']['seconds']:.2f} s) |")
-    lines += ["", f"Bunny, `fis --shadows`: worst mean error {100 * max(r['fis']['mean'] for r in bunny):.2f}% "
-              f"at {ACCURACY_SPP} spp, {100 * max(r['fis-spp']['mean'] for r in bunny):.2f}% at "
-              f"{4 * ACCURACY_SPP} spp (target ≤ 3%)."]
+                     f"{duo(row['footprint'])} | {trio(row['fis-spp'])} ({row['fis-spp']['seconds']:.2f} s) | "
+                     f"{duo(row['footprint-spp'])} |")
+    worst_lo = max(r["fis"]["mean"] for r in bunny)
+    worst_hi = max(r["fis-spp"]["mean"] for r in bunny)
+    worst_fp = max(bunny, key=lambda r: r["footprint"]["mean"])
+    verdict = lambda e: "meets" if e <= 0.03 else "misses"  # noqa: E731
+    lines += ["", f"Bunny, `fis --shadows`: worst mean error {100 * worst_lo:.2f}% at {lo} spp ({verdict(worst_lo)} "
+              f"the 3% target), {100 * worst_hi:.2f}% at {hi} spp ({verdict(worst_hi)} it); the {hi}-spp figure is "
+              f"the footprint-integrated one. At {lo} spp ours against ours at {ref_spp} spp already differs by up to "
+              f"{100 * worst_fp['footprint']['mean']:.2f}% ({worst_fp['material']} r = {worst_fp['roughness']}) before "
+              f"any difference in shading: the pixel footprint sampled at {lo} positions plus the fis noise of {lo} "
+              "passes. More fis samples lower only the second part (\"ours conv.\", "
+              f"{CONVERGED_SAMPLES} samples at {lo} spp: {100 * worst_fp['converged']['mean']:.2f}% against Mitsuba "
+              f"on that row); more sub-pixel samples lower both (at {hi} spp ours against ours is at most "
+              f"{100 * max(r['footprint-spp']['mean'] for r in bunny):.2f}%, and the rest of the error against "
+              f"Mitsuba is the shading and the reference's noise){_mitsuba_at(worst_fp, lo)}."]
     return lines
+
+
+def _mitsuba_at(row: dict, spp: int) -> str:
+    """", where Mitsuba's own ``spp``-sample render is x% from its reference" when that point was measured."""
+    errors = [err for n, _, err in row["equal"]["curve"] if n == spp]
+    return f"; Mitsuba's own {spp}-spp render is {100 * errors[0]:.2f}% from its reference" if errors else ""
 
 
 def run_bunny(quick: bool = False) -> str:
@@ -405,7 +435,8 @@ def _material_row(scene_label, sc, cam, ply, envmap, probe, material, r, ref_spp
     if metallic < 1.0:
         runs.append(("fis-sh", "fis", None, "sh"))
     if shadows:
-        runs += [("fis-ao", "fis", None, "auto"), ("fis-spp", "fis", None, "auto")]
+        runs += [("fis-ao", "fis", None, "auto"), ("fis-spp", "fis", None, "auto"),
+                 ("footprint-ref", "fis", None, "auto")]
     for key, mode, samples, diffuse in runs:
         traced = shadows and mode == "fis" and key != "fis-ao"
         options = shading.ShadingOptions(specular=mode, multiscatter=False, diffuse=diffuse, shadows=traced)
@@ -416,6 +447,10 @@ def _material_row(scene_label, sc, cam, ply, envmap, probe, material, r, ref_spp
             spp = 4 * ACCURACY_SPP
         settings = shading.RenderSettings(spp=spp, ao=shadows and not traced, background="transparent",
                                           shading=options)
+        if key == "footprint-ref":  # independent of the runs it measures: other sub-pixel and fis seeds
+            settings.spp = 64 if quick else FOOTPRINT_REFERENCE_SPP
+            settings.subpixel_seed += 1
+            options.seed += 1
         start = time.perf_counter()
         res = shading.render_scene(sc, cam, probe, settings)
         secs = time.perf_counter() - start
@@ -424,6 +459,10 @@ def _material_row(scene_label, sc, cam, ply, envmap, probe, material, r, ref_spp
         images[key] = res.radiance
         row[key] = {**relative_errors(res.radiance, ref["image"], mask), "seconds": secs}
     row["split-own"] = relative_errors(images["split-sum"], images["converged"], mask)
+    if shadows:
+        row["footprint"] = relative_errors(images["fis"], images["footprint-ref"], mask)
+        row["footprint-spp"] = relative_errors(images["fis-spp"], images["footprint-ref"], mask)
+        row["footprint-ref"]["spp"] = 64 if quick else FOOTPRINT_REFERENCE_SPP
     row["equal"] = _equal_error(ply, cam, envmap, bsdf, ref["image"], mask, row["fis"]["mean"], quick)
     return row
 
