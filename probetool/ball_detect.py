@@ -104,6 +104,9 @@ RANSAC_SUPPORT = 0.65
 MAX_RESIDUAL_SCALE_PX = 0.35
 """Cap of the robust residual scale after the first pass (Tukey cut-off 4.685× this)."""
 
+PARTIAL_PROFILES = True
+"""Edge profiles that leave the frame are searched on their in-frame part (see edge_candidates)."""
+
 SEARCH_FRACTION = 0.12
 """Initial half-width of the radial search window, as a fraction of the candidate radius."""
 
@@ -112,6 +115,11 @@ OUTERMOST = True
 
 LOCK_POLARITY = False
 """Follow the dominant rim polarity after the first pass (off: real rims change polarity)."""
+
+CANDIDATE_STARTS = (1.0, 1.05)
+"""Each Hough circle is refined on the work image from its radius times each of these, the more
+confident fit kept: Hough circles of a blurred ball tend to sit inside its rim, where the
+compressed reflection offers concentric decoys that a start on the rim's outer side avoids."""
 
 CONFIDENT = 0.6
 """A work-image candidate this confident stops the search for more Hough candidates."""
@@ -370,12 +378,16 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     import cv2
 
     lum, radii, angles, inside = _profile_samples(pixels, circle, half_width, n_angles, step)
-    keep = inside.all(axis=1)
+    whole = inside.all(axis=1)
+    # A profile that leaves the frame is kept where it is inside: past the border the samples
+    # repeat the border pixel (no derivative, so no edge). Dropping it would leave the arc of a
+    # large ball near the border unconstrained, and the fit would drift out of the frame there.
+    keep = inside[:, np.argmin(np.abs(radii - circle.r))] if PARTIAL_PROFILES else whole
     m = per_profile
     if radii.size < 7 or not keep.any():
         empty = np.zeros((0, m))
         return {"radius": empty, "strength": empty, "step": empty, "angles": np.zeros(0),
-                "in_frame": int(keep.sum()), "total": n_angles, "circle": circle}
+                "in_frame": int(whole.sum()), "total": n_angles, "circle": circle}
     lin = lum[keep].astype(np.float32)
     prof = _safe_log(lin, floor)
     sigma = max(0.6 / step, 0.5)
@@ -414,7 +426,7 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     hi = np.clip(k + span, 0, radii.size - 1)
     step_height = prof[rows, hi] - prof[rows, lo]
     return {"radius": np.where(present, r_edge, np.nan), "strength": strength, "step": step_height,
-            "angles": angles[keep], "in_frame": int(keep.sum()), "total": n_angles, "circle": circle}
+            "angles": angles[keep], "in_frame": int(whole.sum()), "total": n_angles, "circle": circle}
 
 
 def _candidate_points(e: dict) -> np.ndarray:
@@ -610,8 +622,8 @@ the first HOUGH_ALWAYS always, the others only while no candidate so far is conf
 
 HOUGH_ALWAYS = 1
 """Hough stages always run. One is enough: the next one, on a weaker Canny threshold, cost
-0.06 s at 24 MP (and the ranking of its candidates as much again) and changed no result of
-the 40-capture benchmark (80 detections) by more than 0.16 px."""
+0.06 s at 24 MP (and the ranking of its candidates as much again) and runs only while no
+candidate is confident."""
 
 
 def hough_candidates(log_small: np.ndarray, min_radius: float, max_radius: float, stage: int = 0,
@@ -733,18 +745,28 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
     # Rank the candidates on the work image, then refine the few best at full resolution.
     ranked: list[Detection] = []
     seen: list[Circle] = []
+    confident = False
     for stage in range(len(HOUGH_STAGES)):
         for c in hough_candidates(log_small, lo * scale, hi * scale, stage):
             if any(np.hypot(c.cx - o.cx, c.cy - o.cy) <= 0.1 * o.r and abs(c.r - o.r) <= 0.1 * o.r for o in seen):
                 continue
             seen.append(c)
-            try:
-                ranked.append(refine_circle(lum_small, c, floor=floor, log_small=log_small, scale=1.0,
-                                            search=max(4.0, SEARCH_FRACTION * c.r), passes=2, step_model=False,
-                                            encoding=encoding))
-            except ProcessingError:
-                continue
-        if stage >= HOUGH_ALWAYS - 1 and any(d.confidence >= CONFIDENT for d in ranked):
+            tries = []
+            for factor in CANDIDATE_STARTS:
+                start = Circle(c.cx, c.cy, c.r * factor)
+                try:
+                    tries.append(refine_circle(lum_small, start, floor=floor, log_small=log_small, scale=1.0,
+                                               search=max(4.0, SEARCH_FRACTION * start.r), passes=2,
+                                               step_model=False, encoding=encoding))
+                except ProcessingError:
+                    tries.append(None)
+            if any(tries):
+                ranked.append(max((d for d in tries if d is not None), key=lambda d: d.confidence))
+            if tries[0] is not None and tries[0].confidence >= CONFIDENT:
+                confident = True
+        # Only a candidate's own (first) start may stop the search: a second start can lift a
+        # small decoy to the CONFIDENT score and hide the ball the next stage would find.
+        if stage >= HOUGH_ALWAYS - 1 and confident:
             break
     ranked.sort(key=lambda d: d.confidence, reverse=True)
     ranked = _drop_nested(ranked, min_confidence)
@@ -905,6 +927,21 @@ STEP_SQRT = True
 """Model the reflection just inside the rim as level + β·√depth (a sphere's reflection angle
 changes as √depth near its rim), blurred like the step."""
 
+RIM_STARTS = (0.0, 1.0, 2.0, 3.0, 4.0)
+"""Starts of the rim-step refinement: the edge-point radius grown by these × max(1 px, 0.4 % r)."""
+
+RIM_START_FRACTION = 0.004
+"""The unit of ``RIM_STARTS`` as a fraction of the radius (at least one pixel)."""
+
+RIM_MIN_SUPPORT = 0.6
+"""A start's fit competes only with at least this fraction of the best-supported fit's inliers."""
+
+RIM_LINE = True
+"""Tie every profile's rim value to its background by one line for the whole ball,
+rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
+Linear (HDR) pixels only, as are the several starts of ``RIM_STARTS``: on 8-bit display
+frames, clipped and quantised, neither helped (benchmark, 2026-12)."""
+
 STEP_INSIDE = (0.5, 0.5)
 """The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
 
@@ -940,7 +977,7 @@ def _blurred_sqrt(x: np.ndarray) -> np.ndarray:
 
 def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.ndarray, sigma: float,
                       reach: float, window: tuple[float, float] | None = None,
-                      grid_px: float = STEP_GRID_PX) -> dict:
+                      grid_px: float = STEP_GRID_PX, rim_line: tuple[float, float] | None = None) -> dict:
     """Per-profile rim position by least squares on a blurred step with a linear background.
 
     Each profile pₖ(t) (t: radial offset from the current circle, outward) is modelled, for a
@@ -964,6 +1001,10 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     overrides the window; ``grid_px`` is the spacing of the t₀ grid. ``weights`` (K×S) are 0 for clipped or out-of-frame samples, so
     clipped highlights are censored, not fitted.
 
+    ``rim_line`` = (α, g₀) replaces the free step by the ball's rim value α·aₖ + g₀
+    (:func:`fit_rim_line`): Δₖ = (α − 1)·aₖ + g₀, one fewer unknown per profile, so that
+    the step's position can no longer trade against the reflection just inside it.
+
     Returns ``offset`` (K, NaN where the fit is undetermined or the optimum lies on the edge
     of the grid), ``delta`` (K), ``level`` (K, background at the rim), ``rms`` (K, residual)
     and ``relative_residual`` (K, residual over the window's spread).
@@ -982,28 +1023,39 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     scale = np.maximum(np.sqrt(np.sum(wp * pw, axis=1) / np.maximum(ww.sum(axis=1), 1e-30)), 1e-30)  # conditioning
     pn = pw / scale[:, None]
     wpn = ww * pn
+    rim_offset = None if rim_line is None else rim_line[1] / scale  # g₀ in each profile's units
     for g, t0 in enumerate(grid):
         sel = (t >= t0 + lo) & (t <= t0 + hi)  # the window moves with the rim hypothesis
         ts, ws, ps, wps = t[sel], ww[:, sel], pn[:, sel], wpn[:, sel]
         x = (t0 - ts) / sigma
         step = _norm_cdf(x)
         ramp = [np.sqrt(sigma) * _blurred_sqrt(x)] if STEP_SQRT else []
-        basis = np.stack([np.ones_like(ts), ts - t0, step] + ramp, axis=1)  # S×(3|4)
-        m = basis.shape[1]
-        normal = (ws @ (basis[:, :, None] * basis[:, None, :]).reshape(-1, m * m)).reshape(-1, m, m)
-        rhs = wps @ basis
-        normal = normal + (1e-9 * np.trace(normal, axis1=1, axis2=2) + 1e-9)[:, None, None] * np.eye(basis.shape[1])
-        c = np.linalg.solve(normal, rhs[..., None])[..., 0]
         total = np.sum(wps * ps, axis=1)
         wsum = ws.sum(axis=1)
-        sse = np.maximum(total - np.sum(c * rhs, axis=1), 0.0)
         mean = np.sum(wps, axis=1) / np.maximum(wsum, 1e-30)
         spread = np.maximum(total - wsum * mean * mean, 1e-300)
         # the same window without the step: how much of it does the step explain?
-        n2 = normal[:, :2, :2] + 1e-9 * np.eye(2)
-        r2 = rhs[:, :2]
+        line = np.stack([np.ones_like(ts), ts - t0], axis=1)
+        n2 = (ws @ (line[:, :, None] * line[:, None, :]).reshape(-1, 4)).reshape(-1, 2, 2) + 1e-9 * np.eye(2)
+        r2 = wps @ line
         c2 = np.linalg.solve(n2, r2[..., None])[..., 0]
         sse_line = np.maximum(total - np.sum(c2 * r2, axis=1), 0.0)
+        if rim_line is None:
+            basis = np.stack([np.ones_like(ts), ts - t0, step] + ramp, axis=1)  # S×(3|4)
+            ys, wys = ps, wps
+        else:  # level·(1 + (α − 1)·Φ) + g₀·Φ: the known g₀·Φ moves to the left-hand side
+            basis = np.stack([1.0 + (rim_line[0] - 1.0) * step, ts - t0] + ramp, axis=1)
+            ys = ps - rim_offset[:, None] * step[None, :]
+            wys = ws * ys
+        m = basis.shape[1]
+        normal = (ws @ (basis[:, :, None] * basis[:, None, :]).reshape(-1, m * m)).reshape(-1, m, m)
+        rhs = wys @ basis
+        normal = normal + (1e-9 * np.trace(normal, axis1=1, axis2=2) + 1e-9)[:, None, None] * np.eye(basis.shape[1])
+        c = np.linalg.solve(normal, rhs[..., None])[..., 0]
+        sse = np.maximum(np.sum(wys * ys, axis=1) - np.sum(c * rhs, axis=1), 0.0)
+        if rim_line is not None:  # report (level, slope, Δ, β) as the free model does
+            delta = (rim_line[0] - 1.0) * c[:, 0] + rim_offset
+            c = np.concatenate([c[:, :2], delta[:, None], c[:, 2:]], axis=1)
         score[:, g] = -sse_line / np.maximum(sse, 1e-12 * spread)
         rel[:, g] = sse / spread
         mse[:, g] = sse / np.maximum(wsum, 1e-30)
@@ -1019,7 +1071,7 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     n = counts[rows, j]
     interior = (j > 0) & (j < grid.size - 1) & (n >= 8)
     best = coefs[rows, j]
-    rms = np.sqrt(mse[rows, j] * n / np.maximum(n - 5, 1)) * scale
+    rms = np.sqrt(mse[rows, j] * n / np.maximum(n - (5 if rim_line is None else 4), 1)) * scale
     return {"offset": np.where(interior, offset, np.nan), "delta": best[:, 2], "level": best[:, 0], "rms": rms,
             "relative_residual": rel[rows, j]}
 
@@ -1060,19 +1112,64 @@ def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linea
     return float(best)
 
 
+def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) -> tuple[float, float] | None:
+    """The line rim = α·background + g₀ through the per-profile (background, rim value) pairs
+    of a free step fit: least median of squares over point pairs, then Tukey-weighted least
+    squares; None when it is undetermined.
+
+    Physics: a mirror sphere's rim reflects the grazing ray, which continues past the
+    ball. Seen from a finite distance it is the direction of the background just beside
+    the rim, so the rim is the ball's reflectance times that background (α = R, g₀ = 0);
+    from far away (the orthographic limit) every rim point reflects the same direction
+    straight behind the ball (α = 0, g₀ = R·L(−view)). One line covers both and every
+    camera in between, and ties the step at each profile to its own background.
+    """
+    x, y = np.asarray(background, np.float64), np.asarray(rim, np.float64)
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if x.size < 12 or not np.ptp(x) > 0:
+        return None
+    # Start: least median of squares over lines through random pairs (robust to half outliers).
+    i, j = np.random.default_rng(0).integers(0, x.size, size=(2, 400))
+    pairs = np.abs(x[i] - x[j]) > 1e-12 * np.ptp(x)
+    if not pairs.any():
+        return None
+    i, j = i[pairs], j[pairs]
+    slopes = (y[i] - y[j]) / (x[i] - x[j])
+    offsets = y[i] - slopes * x[i]
+    k = np.argmin(np.median((y[None, :] - slopes[:, None] * x[None, :] - offsets[:, None]) ** 2, axis=1))
+    alpha, offset = float(slopes[k]), float(offsets[k])
+    for _ in range(iterations):
+        res = y - (alpha * x + offset)
+        scale = max(1.4826 * np.median(np.abs(res - np.median(res))), 1e-12 * max(np.abs(y).max(), 1e-30))
+        u = res / (4.685 * scale)
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if np.count_nonzero(w) < 12:
+            return None
+        sw = np.sqrt(w)
+        (alpha, offset), *_ = np.linalg.lstsq(np.stack([x, np.ones_like(x)], axis=1) * sw[:, None], y * sw, rcond=None)
+    if not np.isfinite([alpha, offset]).all():
+        return None
+    return float(alpha), float(offset)
+
+
 def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linear", sigma: float | None = None,
-                    passes: int = STEP_PASSES) -> tuple[Circle, np.ndarray, np.ndarray, dict]:
+                    passes: int = STEP_PASSES, rim_line: bool | None = None) -> tuple[Circle, np.ndarray, np.ndarray, dict]:
     """Sub-pixel circle from the blurred-step model of :func:`fit_blurred_steps` on full-resolution
     profiles (linear luminance; sRGB-decoded when ``encoding == "display"``).
 
     Each pass fits the rim position on every profile, then the circle by the robust geometric
     fit (Tukey, prior weight ∝ the step's signal-to-residual ratio), and re-centres the
     profiles on the new circle with a narrower search. ``sigma`` (the rim's blur) is
-    estimated by :func:`estimate_rim_blur` when not given.
+    estimated by :func:`estimate_rim_blur` when not given. With ``rim_line`` (default:
+    ``RIM_LINE`` for linear pixels) each pass first fits free steps, takes the ball's rim line
+    through them (:func:`fit_rim_line`) and locates the rim on every profile with it.
 
     Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms).
     """
     pixels = _as_float(pixels)
+    if rim_line is None:
+        rim_line = RIM_LINE and encoding == "linear"
     if sigma is None:
         sigma = estimate_rim_blur(pixels, start, encoding)
     circle = start
@@ -1084,7 +1181,12 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
         n_angles = int(np.clip(2.0 * np.pi * circle.r / 1.5, 90, STEP_MAX_PROFILES))
         prof, w, t, angles = _step_profiles(pixels, circle, n_angles, reach + STEP_INSIDE[0] + STEP_INSIDE[1] * sigma,
                                             reach + 4.0 * sigma + 2.5, encoding)
-        fit = fit_blurred_steps(prof, w, t, sigma, reach)
+        line = None
+        if rim_line:  # the ball's rim line from free fits on these profiles
+            free = fit_blurred_steps(prof, w, t, sigma, reach)
+            ok = np.isfinite(free["offset"])
+            line = fit_rim_line(free["level"][ok], (free["level"] + free["delta"])[ok])
+        fit = fit_blurred_steps(prof, w, t, sigma, reach, rim_line=line)
         snr = np.abs(fit["delta"]) / np.maximum(fit["rms"], 1e-30)
         ok = (np.isfinite(fit["offset"]) & np.isfinite(snr) & (snr >= 4.0)
               & (np.abs(fit["delta"]) >= 0.03 * np.abs(fit["level"])))
@@ -1107,21 +1209,42 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
 
 def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "linear") -> Detection:
     """``detection`` with its circle refined by :func:`refine_rim_step` (edge points, inliers and
-    residual replaced by the step model's). The edge-point circle is kept when the step model
-    cannot be fitted (too few unclipped, contrasted profiles) or moves it by more than
-    max(2 px, 1 % r)."""
+    residual replaced by the step model's).
+
+    The step model converges only within about a pixel of the rim, and the edge-point circle
+    tends to sit inside it (on the first bright reflected feature), so it is started from
+    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r) (linear pixels; display frames: one start), sigma estimated once; the
+    fit whose edge points agree best with their circle (least residual RMS, among fits that
+    keep at least ``RIM_MIN_SUPPORT`` of the best-supported fit's inlier profiles) wins:
+    profiles converge on one circle only at the rim itself. The edge-point circle is kept
+    when the step model cannot be fitted (too few unclipped, contrasted profiles) or moves
+    it by more than max(2 px, 1 % r) beyond the largest start.
+    """
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
+    c = detection.circle
+    unit = max(1.0, RIM_START_FRACTION * c.r)
     try:
-        circle, pts, inl, facts = refine_rim_step(pixels, detection.circle, encoding=encoding)
+        sigma = estimate_rim_blur(_as_float(pixels), c, encoding)
     except ProcessingError:
         return detection
-    c = detection.circle
-    limit = max(2.0, 0.01 * c.r)
-    if not np.isfinite([circle.cx, circle.cy, circle.r]).all():
+    starts = RIM_STARTS if encoding == "linear" else (0.0,)
+    rim_line = RIM_LINE and encoding == "linear"
+    fits = []
+    for grow in starts:
+        try:
+            fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
+                                        rim_line=rim_line))
+        except ProcessingError:
+            continue
+    limit = max(2.0, 0.01 * c.r) + (max(RIM_STARTS) * unit if encoding == "linear" else 0.0)
+    fits = [f for f in fits if np.isfinite([f[0].cx, f[0].cy, f[0].r]).all() and np.isfinite(f[3]["rim_rms_px"])
+            and np.hypot(f[0].cx - c.cx, f[0].cy - c.cy) <= limit and abs(f[0].r - c.r) <= limit]
+    if not fits:
         return detection
-    if np.hypot(circle.cx - c.cx, circle.cy - c.cy) > limit or abs(circle.r - c.r) > limit:
-        return detection
+    support = max(int(np.count_nonzero(f[2])) for f in fits)
+    circle, pts, inl, facts = min((f for f in fits if np.count_nonzero(f[2]) >= RIM_MIN_SUPPORT * support),
+                                  key=lambda f: f[3]["rim_rms_px"])
     detection.circle = circle
     detection.edge_points, detection.inliers = pts, inl
     detection.residual_rms = facts["rim_rms_px"]

@@ -149,6 +149,27 @@ def fit_silhouette_cone(points: np.ndarray, focal_px: float, principal: tuple[fl
     return m / norm, float(np.arccos(1.0 / norm))
 
 
+def _project(ray: np.ndarray, focal_px: float, principal: tuple[float, float]) -> tuple[float, float]:
+    """Image point (y down) of a camera-frame ray in front of the pinhole (inverse of _pixel_ray)."""
+    return (principal[0] + focal_px * ray[0] / -ray[2], principal[1] - focal_px * ray[1] / -ray[2])
+
+
+def cone_outline_circle(axis: np.ndarray, beta: float, focal_px: float, principal: tuple[float, float]) -> Circle:
+    """The circle through the outline's two points on the radial line of a silhouette cone
+    (axis ĉ, half-angle β): its rays ĉ·cos β ± û·sin β, û the unit vector ⊥ ĉ toward the
+    image's radial direction. The inverse of how :func:`perspective_geometry` makes the
+    cone from a circle, so the two agree exactly on the radial line (an off-axis outline
+    is an ellipse; this is its major axis)."""
+    axis = sphere.normalize(np.asarray(axis, np.float64))
+    x0, y0 = _project(axis, focal_px, principal)
+    off = np.array([x0 - principal[0], principal[1] - y0, 0.0])  # camera frame, y up
+    radial = off if np.linalg.norm(off) > 1e-9 * focal_px else np.array([1.0, 0.0, 0.0])
+    u = sphere.normalize(radial - (radial @ axis) * axis)
+    p1 = _project(np.cos(beta) * axis - np.sin(beta) * u, focal_px, principal)
+    p2 = _project(np.cos(beta) * axis + np.sin(beta) * u, focal_px, principal)
+    return Circle(0.5 * (p1[0] + p2[0]), 0.5 * (p1[1] + p2[1]), 0.5 * float(np.hypot(p2[0] - p1[0], p2[1] - p1[1])))
+
+
 def perspective_geometry(circle: Circle, width: int, height: int, *, focal_px: float | None = None,
                          distance_over_radius: float | None = None,
                          principal: tuple[float, float] | None = None,
@@ -156,7 +177,8 @@ def perspective_geometry(circle: Circle, width: int, height: int, *, focal_px: f
     """Perspective geometry from the silhouette and what is known about the camera.
 
     With ``focal_px``: the line of sight and R/D come from the silhouette — fitted to the
-    detector's ``edge_points`` as a cone (:func:`fit_silhouette_cone`) when given, else from
+    detector's ``edge_points`` as a cone (:func:`fit_silhouette_cone`) when given (the
+    geometry's circle is then that cone's outline, :func:`cone_outline_circle`), else from
     the circle's two rim points on the radial line (module docstring). Without it,
     ``distance_over_radius`` (D/R, e.g. from --distance-m and --ball-mm) gives
     β = asin(R/D) and f = r / tan β, assuming the ball near the principal point.
@@ -181,6 +203,7 @@ def perspective_geometry(circle: Circle, width: int, height: int, *, focal_px: f
     beta = 0.5 * np.arccos(np.clip(r1 @ r2, -1.0, 1.0))
     if edge_points is not None and len(edge_points) >= 8:
         axis, beta = fit_silhouette_cone(np.asarray(edge_points, float), focal_px, principal)
+        circle = cone_outline_circle(axis, beta, focal_px, principal)  # report the outline actually used
     if distance_over_radius is not None and abs(np.sin(beta) * distance_over_radius - 1.0) > 0.05:
         warn("the focal length implies a camera distance of %.2f ball radii, not the %.2f given; using the focal length",
              1.0 / np.sin(beta), distance_over_radius)

@@ -82,6 +82,38 @@ def test_silhouette_cone_fit_is_exact_off_axis():
     assert np.allclose(got_axis, axis, atol=1e-9) and got_beta == pytest.approx(beta, abs=1e-9)
 
 
+def test_geometry_reports_the_outline_of_the_cone_it_uses():
+    """An off-axis ball's outline is an ellipse. Given its rim points, the perspective geometry
+    unwraps with the fitted cone and its circle is that cone's outline on the radial line: the
+    outline's two extreme points on the line through the principal point lie on it (to 1e-6 px),
+    and a circle with no edge points goes circle → cone → circle unchanged (to 1e-9 px)."""
+    f, w, h = 1000.0, 1200, 800
+    axis = sphere.normalize(np.array([0.3, -0.2, -1.0]))
+    beta = np.radians(6.0)
+    u = sphere.normalize(np.cross(axis, [0, 1, 0]))
+    v = np.cross(axis, u)
+    phi = np.linspace(0, 2 * np.pi, 3600, endpoint=False)[:, None]
+    rays = np.cos(beta) * axis + np.sin(beta) * (np.cos(phi) * u + np.sin(phi) * v)
+    pts = np.stack([w / 2 + f * rays[:, 0] / -rays[:, 2], h / 2 - f * rays[:, 1] / -rays[:, 2]], 1)
+    rough = Circle(float(pts[:, 0].mean()) + 2.0, float(pts[:, 1].mean()) - 1.0, 90.0)
+    geom = unwrap.perspective_geometry(rough, w, h, focal_px=f, edge_points=pts)
+    c = geom.circle
+    radial = np.array([c.cx - w / 2, c.cy - h / 2]) / np.hypot(c.cx - w / 2, c.cy - h / 2)
+    along = (pts - [w / 2, h / 2]) @ radial
+    across = (pts - [w / 2, h / 2]) @ np.array([-radial[1], radial[0]])
+    on_line = np.abs(across) < 0.5
+    lo, hi = pts[on_line][np.argmin(along[on_line])], pts[on_line][np.argmax(along[on_line])]
+    for p in (lo, hi):
+        assert abs(np.hypot(p[0] - c.cx, p[1] - c.cy) - c.r) < 0.05  # 3600 samples: ≤ 0.05 px apart
+    exact = unwrap.cone_outline_circle(-geom.ball_to_camera[:, 2], np.arcsin(geom.radius_over_distance), f,
+                                       (w / 2, h / 2))
+    assert np.allclose([exact.cx, exact.cy, exact.r], [c.cx, c.cy, c.r], atol=1e-6)
+    plain = unwrap.perspective_geometry(Circle(700.0, 300.0, 80.0), w, h, focal_px=f)
+    back = unwrap.cone_outline_circle(-plain.ball_to_camera[:, 2], np.arcsin(plain.radius_over_distance), f,
+                                      (w / 2, h / 2))
+    assert np.allclose([back.cx, back.cy, back.r], [700.0, 300.0, 80.0], atol=1e-9)
+
+
 def test_ortho_unwrap_matches_the_environment():
     """Forward-rendered ortho ball (4×4 supersampled): relative RMSE over valid texels < 1 %."""
     w, h, cx, cy, r = 640, 480, 300.3, 250.7, 180.2

@@ -51,9 +51,9 @@ def environments() -> list[tuple[str, np.ndarray]]:
 
 def make_capture(env: np.ndarray, rng: np.random.Generator, *, width: int = 1024, height: int = 768,
                  model: str = "ortho", radius: float | None = None, blur_px: float = 0.0, noise: bool = True,
-                 yaw: float = 0.0, samples=(1, 2, 8)) -> dict:
-    """Render one frame with a randomly placed ball; returns the 8-bit-decoded frame, its
-    linear radiance and the truth (centre, radius, geometry)."""
+                 yaw: float = 0.0, samples=(1, 2, 8), centre: tuple[float, float] | None = None) -> dict:
+    """Render one frame with a ball placed at random (or at ``centre``); returns the
+    8-bit-decoded frame, its linear radiance and the truth (centre, radius, geometry)."""
     from probetool import synth
 
     cam = synth.Camera(model=model, width=width, height=height, yaw_deg=yaw)
@@ -61,6 +61,8 @@ def make_capture(env: np.ndarray, rng: np.random.Generator, *, width: int = 1024
     margin = r + 2.0
     cx = rng.uniform(margin, width - margin) if width > 2 * margin else width / 2
     cy = rng.uniform(margin, height - margin) if height > 2 * margin else height / 2
+    if centre is not None:
+        cx, cy = map(float, centre)
     if model == "perspective":  # on the optical axis, where the outline is exactly a circle
         cx, cy = cam.principal_point
     ball = synth.make_ball(cam, (cx, cy), r)
@@ -108,6 +110,27 @@ def detection_cases(quick: bool, model: str = "ortho") -> list[dict]:
         name, env = envs[k % len(envs)]
         blur = float(rng.choice([0.0, 0.0, 0.7, 1.5]))
         cases.append({"env": name, "capture": make_capture(env, rng, blur_px=blur, model=model), "blur": blur})
+    return cases
+
+
+SIZE_RANGE_PX = (100.0, 1500.0)
+"""The issue's ball sizes (diameters, pixels) for the size-range table."""
+
+
+def size_range_cases(quick: bool) -> list[dict]:
+    """Captures over the issue's ball sizes: diameter log-uniform in SIZE_RANGE_PX, in a 4:3 frame
+    whose height is max(768, 1.3 × diameter), at random positions, with the same environments,
+    blur and noise as :func:`detection_cases`."""
+    rng = np.random.default_rng(20261214)
+    envs = environments()
+    cases = []
+    for k in range(12 if quick else 40):
+        name, env = envs[k % len(envs)]
+        blur = float(rng.choice([0.0, 0.0, 0.7, 1.5]))
+        diameter = float(np.exp(rng.uniform(*np.log(SIZE_RANGE_PX))))
+        height = int(max(768, np.ceil(1.3 * diameter / 8) * 8))
+        cases.append({"env": name, "blur": blur, "capture": make_capture(env, rng, width=height * 4 // 3, height=height,
+                                                                         radius=diameter / 2, blur_px=blur)})
     return cases
 
 
@@ -326,6 +349,8 @@ def run(quick: bool, out_dir: Path) -> str:
     cases = detection_cases(quick)
     names = ("probetool, 8-bit frame", "probetool, HDR (as after merge)", "OpenCV HoughCircles, 8-bit frame")
     rows = _detect_rows(cases, names)
+    size_cases = size_range_cases(quick)
+    size_rows = _detect_rows(size_cases, names, ablation=())
     persp_cases = detection_cases(quick, "perspective")
     persp_rows = _detect_rows(persp_cases, ("probetool, 8-bit frame", "probetool, HDR (as after merge)"), ablation=())
     photo_rows, photo_counts = _photometric_rows(persp_cases)
@@ -345,6 +370,12 @@ def run(quick: bool, out_dir: Path) -> str:
              ]
     table, summary = _table(rows)
     lines += table
+    radii = [c["capture"]["truth"][2] for c in size_cases]
+    lines += ["", f"The same over the issue's ball sizes: {len(size_cases)} captures with diameters "
+              f"{SIZE_RANGE_PX[0]:.0f}–{SIZE_RANGE_PX[1]:.0f} px (log-uniform; here r = {min(radii):.0f}…{max(radii):.0f} px), "
+              "each in a 4:3 frame of height max(768, 1.3 × diameter) px, balls anywhere in it (some within a few "
+              "pixels of its edge):", ""]
+    lines += _table(size_rows)[0]
     persp_table, persp_summary = _table({**persp_rows, **photo_rows})
     lines += ["", f"The same on {len(persp_cases)} perspective captures (50 mm on 36 mm, ball on the optical axis "
               "so that its outline is exactly a circle; here, unlike `synth`'s orthographic ball in a pinhole "
