@@ -936,6 +936,9 @@ RIM_START_FRACTION = 0.004
 RIM_MIN_SUPPORT = 0.6
 """A start's fit competes only with at least this fraction of the best-supported fit's inliers."""
 
+RIM_SELECT_PASSES = 1
+"""Rim-step passes run from every start before the winner is chosen and refined alone."""
+
 RIM_LINE = True
 """Tie every profile's rim value to its background by one line for the whole ball,
 rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
@@ -1014,11 +1017,18 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     grid = np.arange(-reach, reach + 1e-9, grid_px)
     pw, ww = profiles.astype(np.float64), weights.astype(np.float64)
     k = pw.shape[0]
-    score = np.full((k, grid.size), np.inf)
-    rel = np.full((k, grid.size), np.inf)
-    mse = np.full((k, grid.size), np.inf)
-    coefs = np.zeros((k, grid.size, 4))
-    counts = np.zeros((k, grid.size))
+    m = (3 if rim_line is None else 2) + (1 if STEP_SQRT else 0)
+    gsize = grid.size
+    # Normal equations of every window (line only, and the step model), solved in one batch.
+    n2 = np.empty((gsize, k, 2, 2))
+    r2 = np.empty((gsize, k, 2))
+    normal = np.empty((gsize, k, m, m))
+    rhs = np.empty((gsize, k, m))
+    total = np.empty((gsize, k))
+    total_y = np.empty((gsize, k))
+    wsum = np.empty((gsize, k))
+    wmean = np.empty((gsize, k))
+    counts = np.empty((gsize, k))
     wp = ww * pw
     scale = np.maximum(np.sqrt(np.sum(wp * pw, axis=1) / np.maximum(ww.sum(axis=1), 1e-30)), 1e-30)  # conditioning
     pn = pw / scale[:, None]
@@ -1030,16 +1040,13 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
         x = (t0 - ts) / sigma
         step = _norm_cdf(x)
         ramp = [np.sqrt(sigma) * _blurred_sqrt(x)] if STEP_SQRT else []
-        total = np.sum(wps * ps, axis=1)
-        wsum = ws.sum(axis=1)
-        mean = np.sum(wps, axis=1) / np.maximum(wsum, 1e-30)
-        spread = np.maximum(total - wsum * mean * mean, 1e-300)
-        # the same window without the step: how much of it does the step explain?
-        line = np.stack([np.ones_like(ts), ts - t0], axis=1)
-        n2 = (ws @ (line[:, :, None] * line[:, None, :]).reshape(-1, 4)).reshape(-1, 2, 2) + 1e-9 * np.eye(2)
-        r2 = wps @ line
-        c2 = np.linalg.solve(n2, r2[..., None])[..., 0]
-        sse_line = np.maximum(total - np.sum(c2 * r2, axis=1), 0.0)
+        total[g] = np.sum(wps * ps, axis=1)
+        wsum[g] = ws.sum(axis=1)
+        wmean[g] = np.sum(wps, axis=1)
+        counts[g] = np.count_nonzero(ws, axis=1)
+        line = np.stack([np.ones_like(ts), ts - t0], axis=1)  # the window without the step
+        n2[g] = (ws @ (line[:, :, None] * line[:, None, :]).reshape(-1, 4)).reshape(-1, 2, 2)
+        r2[g] = wps @ line
         if rim_line is None:
             basis = np.stack([np.ones_like(ts), ts - t0, step] + ramp, axis=1)  # S×(3|4)
             ys, wys = ps, wps
@@ -1047,20 +1054,25 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
             basis = np.stack([1.0 + (rim_line[0] - 1.0) * step, ts - t0] + ramp, axis=1)
             ys = ps - rim_offset[:, None] * step[None, :]
             wys = ws * ys
-        m = basis.shape[1]
-        normal = (ws @ (basis[:, :, None] * basis[:, None, :]).reshape(-1, m * m)).reshape(-1, m, m)
-        rhs = wys @ basis
-        normal = normal + (1e-9 * np.trace(normal, axis1=1, axis2=2) + 1e-9)[:, None, None] * np.eye(basis.shape[1])
-        c = np.linalg.solve(normal, rhs[..., None])[..., 0]
-        sse = np.maximum(np.sum(wys * ys, axis=1) - np.sum(c * rhs, axis=1), 0.0)
-        if rim_line is not None:  # report (level, slope, Δ, β) as the free model does
-            delta = (rim_line[0] - 1.0) * c[:, 0] + rim_offset
-            c = np.concatenate([c[:, :2], delta[:, None], c[:, 2:]], axis=1)
-        score[:, g] = -sse_line / np.maximum(sse, 1e-12 * spread)
-        rel[:, g] = sse / spread
-        mse[:, g] = sse / np.maximum(wsum, 1e-30)
-        coefs[:, g, :c.shape[1]] = c * scale[:, None]
-        counts[:, g] = np.count_nonzero(ws, axis=1)
+        normal[g] = (ws @ (basis[:, :, None] * basis[:, None, :]).reshape(-1, m * m)).reshape(-1, m, m)
+        rhs[g] = wys @ basis
+        total_y[g] = np.sum(wys * ys, axis=1)
+    normal += (1e-9 * np.trace(normal, axis1=2, axis2=3) + 1e-9)[..., None, None] * np.eye(m)
+    c = np.linalg.solve(normal, rhs[..., None])[..., 0]  # G×K×m
+    sse = np.maximum(total_y - np.sum(c * rhs, axis=2), 0.0)
+    c2 = np.linalg.solve(n2 + 1e-9 * np.eye(2), r2[..., None])[..., 0]
+    sse_line = np.maximum(total - np.sum(c2 * r2, axis=2), 0.0)  # how much of it does the step explain?
+    mean = wmean / np.maximum(wsum, 1e-30)
+    spread = np.maximum(total - wsum * mean * mean, 1e-300)
+    if rim_line is not None:  # report (level, slope, Δ, β) as the free model does
+        delta = (rim_line[0] - 1.0) * c[..., 0] + rim_offset
+        c = np.concatenate([c[..., :2], delta[..., None], c[..., 2:]], axis=2)
+    score = (-sse_line / np.maximum(sse, 1e-12 * spread)).T  # K×G
+    rel = (sse / spread).T
+    mse = (sse / np.maximum(wsum, 1e-30)).T
+    coefs = np.zeros((k, gsize, 4))
+    coefs[..., :c.shape[2]] = np.transpose(c, (1, 0, 2)) * scale[:, None, None]
+    counts = counts.T
     j = np.argmin(score, axis=1)
     rows = np.arange(k)
     jj = np.clip(j, 1, grid.size - 2)
@@ -1154,18 +1166,20 @@ def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) 
 
 
 def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linear", sigma: float | None = None,
-                    passes: int = STEP_PASSES, rim_line: bool | None = None) -> tuple[Circle, np.ndarray, np.ndarray, dict]:
+                    passes: int = STEP_PASSES, rim_line: bool | None = None,
+                    reach: float | None = None) -> tuple[Circle, np.ndarray, np.ndarray, dict]:
     """Sub-pixel circle from the blurred-step model of :func:`fit_blurred_steps` on full-resolution
     profiles (linear luminance; sRGB-decoded when ``encoding == "display"``).
 
     Each pass fits the rim position on every profile, then the circle by the robust geometric
     fit (Tukey, prior weight ∝ the step's signal-to-residual ratio), and re-centres the
-    profiles on the new circle with a narrower search. ``sigma`` (the rim's blur) is
+    profiles on the new circle with a narrower search (``reach``, ± pixels, starts at
+    max(1.5, 1.5σ) unless given). ``sigma`` (the rim's blur) is
     estimated by :func:`estimate_rim_blur` when not given. With ``rim_line`` (default:
     ``RIM_LINE`` for linear pixels) each pass first fits free steps, takes the ball's rim line
     through them (:func:`fit_rim_line`) and locates the rim on every profile with it.
 
-    Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms).
+    Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms, reach).
     """
     pixels = _as_float(pixels)
     if rim_line is None:
@@ -1173,7 +1187,7 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
     if sigma is None:
         sigma = estimate_rim_blur(pixels, start, encoding)
     circle = start
-    reach = max(1.5, 1.5 * sigma)
+    reach = max(1.5, 1.5 * sigma) if reach is None else float(reach)
     pts = np.zeros((0, 2))
     inl = np.zeros(0, bool)
     rms = float("inf")
@@ -1204,7 +1218,8 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
         inl = robust_w > 0
         rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("inf")
         reach = max(1.0, min(reach, 4.0 * rms + 0.5))
-    return circle, pts, inl, {"rim_sigma_px": float(sigma), "rim_profiles": int(len(pts)), "rim_rms_px": rms}
+    return circle, pts, inl, {"rim_sigma_px": float(sigma), "rim_profiles": int(len(pts)), "rim_rms_px": rms,
+                              "rim_reach_px": float(reach)}
 
 
 def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "linear") -> Detection:
@@ -1213,12 +1228,14 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
 
     The step model converges only within about a pixel of the rim, and the edge-point circle
     tends to sit inside it (on the first bright reflected feature), so it is started from
-    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r) (linear pixels; display frames: one start), sigma estimated once; the
-    fit whose edge points agree best with their circle (least residual RMS, among fits that
-    keep at least ``RIM_MIN_SUPPORT`` of the best-supported fit's inlier profiles) wins:
-    profiles converge on one circle only at the rim itself. The edge-point circle is kept
-    when the step model cannot be fitted (too few unclipped, contrasted profiles) or moves
-    it by more than max(2 px, 1 % r) beyond the largest start.
+    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r) (linear pixels; display
+    frames: one start), sigma estimated once. After ``RIM_SELECT_PASSES`` passes from each,
+    the fit whose edge points agree best with their circle (least residual RMS, among fits
+    that keep at least ``RIM_MIN_SUPPORT`` of the best-supported fit's inlier profiles) wins
+    — profiles converge on one circle only at the rim itself — and alone runs the remaining
+    passes. The edge-point circle is kept when the step model cannot be fitted (too few
+    unclipped, contrasted profiles) or moves it by more than max(2 px, 1 % r) beyond the
+    largest start.
     """
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
@@ -1231,10 +1248,11 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     starts = RIM_STARTS if encoding == "linear" else (0.0,)
     rim_line = RIM_LINE and encoding == "linear"
     fits = []
+    select = RIM_SELECT_PASSES if len(starts) > 1 else STEP_PASSES
     for grow in starts:
         try:
             fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
-                                        rim_line=rim_line))
+                                        rim_line=rim_line, passes=select))
         except ProcessingError:
             continue
     limit = max(2.0, 0.01 * c.r) + (max(RIM_STARTS) * unit if encoding == "linear" else 0.0)
@@ -1245,6 +1263,12 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     support = max(int(np.count_nonzero(f[2])) for f in fits)
     circle, pts, inl, facts = min((f for f in fits if np.count_nonzero(f[2]) >= RIM_MIN_SUPPORT * support),
                                   key=lambda f: f[3]["rim_rms_px"])
+    if select < STEP_PASSES:
+        try:
+            circle, pts, inl, facts = refine_rim_step(pixels, circle, encoding=encoding, sigma=sigma, rim_line=rim_line,
+                                                      passes=STEP_PASSES - select, reach=facts["rim_reach_px"])
+        except ProcessingError:
+            pass
     detection.circle = circle
     detection.edge_points, detection.inliers = pts, inl
     detection.residual_rms = facts["rim_rms_px"]

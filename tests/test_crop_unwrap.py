@@ -68,17 +68,23 @@ def test_perspective_lookup_obeys_the_law_of_reflection():
     assert not look.valid[blind].any()
 
 
-def test_silhouette_cone_fit_is_exact_off_axis():
-    f, w, h = 1000.0, 1200, 800
-    axis = sphere.normalize(np.array([0.3, -0.2, -1.0]))
-    beta = np.radians(6.0)
+OFF_AXIS = (1000.0, 1200, 800, sphere.normalize(np.array([0.3, -0.2, -1.0])), np.radians(6.0))
+"""focal px, width, height, cone axis and half-angle of an off-axis ball (elliptical outline)."""
+
+
+def _off_axis_outline(n: int) -> np.ndarray:
+    """n image points (N×2) of the outline of the OFF_AXIS silhouette cone."""
+    f, w, h, axis, beta = OFF_AXIS
     u = sphere.normalize(np.cross(axis, [0, 1, 0]))
     v = np.cross(axis, u)
-    phi = np.linspace(0, 2 * np.pi, 90, endpoint=False)[:, None]
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)[:, None]
     rays = np.cos(beta) * axis + np.sin(beta) * (np.cos(phi) * u + np.sin(phi) * v)
-    x = w / 2 + f * rays[:, 0] / -rays[:, 2]
-    y = h / 2 - f * rays[:, 1] / -rays[:, 2]
-    got_axis, got_beta = unwrap.fit_silhouette_cone(np.stack([x, y], 1), f, (w / 2, h / 2))
+    return np.stack([w / 2 + f * rays[:, 0] / -rays[:, 2], h / 2 - f * rays[:, 1] / -rays[:, 2]], 1)
+
+
+def test_silhouette_cone_fit_is_exact_off_axis():
+    f, w, h, axis, beta = OFF_AXIS
+    got_axis, got_beta = unwrap.fit_silhouette_cone(_off_axis_outline(90), f, (w / 2, h / 2))
     assert np.allclose(got_axis, axis, atol=1e-9) and got_beta == pytest.approx(beta, abs=1e-9)
 
 
@@ -87,14 +93,8 @@ def test_geometry_reports_the_outline_of_the_cone_it_uses():
     unwraps with the fitted cone and its circle is that cone's outline on the radial line: the
     outline's two extreme points on the line through the principal point lie on it (to 1e-6 px),
     and a circle with no edge points goes circle → cone → circle unchanged (to 1e-9 px)."""
-    f, w, h = 1000.0, 1200, 800
-    axis = sphere.normalize(np.array([0.3, -0.2, -1.0]))
-    beta = np.radians(6.0)
-    u = sphere.normalize(np.cross(axis, [0, 1, 0]))
-    v = np.cross(axis, u)
-    phi = np.linspace(0, 2 * np.pi, 3600, endpoint=False)[:, None]
-    rays = np.cos(beta) * axis + np.sin(beta) * (np.cos(phi) * u + np.sin(phi) * v)
-    pts = np.stack([w / 2 + f * rays[:, 0] / -rays[:, 2], h / 2 - f * rays[:, 1] / -rays[:, 2]], 1)
+    f, w, h, _, _ = OFF_AXIS
+    pts = _off_axis_outline(3600)
     rough = Circle(float(pts[:, 0].mean()) + 2.0, float(pts[:, 1].mean()) - 1.0, 90.0)
     geom = unwrap.perspective_geometry(rough, w, h, focal_px=f, edge_points=pts)
     c = geom.circle

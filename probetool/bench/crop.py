@@ -395,9 +395,9 @@ def run(quick: bool, out_dir: Path) -> str:
               "δ = r·α²/8), which in these maps is often as dark as, or darker than, the background beside the ball, "
               "so the visible edge is the first bright reflected feature, a few tenths of a pixel inside the "
               "silhouette, and that depth grows with r (a bias in per cent, not in pixels). The same happens in "
-              "the perspective captures, where the rim reflects exactly what lies beside it. The rim-step model adds a "
-              "bias of its own on a pure step: up to ±0.4 px without noise, and 0.3–0.9 px inward with the "
-              "benchmark's noise, where the edge points stay within 0.05 px (its score is a ratio of residuals over "
+              "the perspective captures, where the rim reflects exactly what lies beside it. The rim-step model (one start, "
+              "as the table runs it) adds a bias of its own on a pure step: up to 0.4 px inward without noise, and "
+              "0.25–1.0 px inward with the benchmark's noise, where the edge points stay within 0.07 px (its score is a ratio of residuals over "
               "a window that moves with the rim hypothesis; which part of that makes it noise-biased was not "
               "isolated: an explained-sum-of-squares score on the same windows was far worse); a fixed-window step model with a maximum-likelihood blur width is unbiased on pure steps "
               "(±0.03 px, tried) but was worse on the textured maps, so the detector keeps the rim-step model.", ""]

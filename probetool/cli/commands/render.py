@@ -65,7 +65,7 @@ def _split_specular(values: tuple[str, ...]) -> tuple[str, str | None]:
 @click.option("--metallic", type=click.FloatRange(0.0, 1.0), default=None, help="Override metallic.")
 @click.option("--roughness", type=click.FloatRange(0.0, 1.0), default=None, help="Override perceptual roughness.")
 @click.option("--spheres", is_flag=True, help="Render the look-dev grid (roughness 0→1; dielectric and metal rows) instead of a mesh.")
-@click.option("--spp", type=click.IntRange(1, 1024), default=1, show_default=True, help="Stratified samples per pixel (anti-aliasing).")
+@click.option("--spp", type=click.IntRange(1, 1024), default=1, show_default=True, help="Samples per pixel (anti-aliasing): a per-pixel scrambled Sobol net of positions, box filter.")
 @click.option("--ao", is_flag=True, help="Ray-traced ambient and specular occlusion from the mesh itself.")
 @click.option("--ao-samples", type=click.IntRange(1, 1024), default=16, show_default=True, help="Occlusion rays per hit (each of AO and SO).")
 @click.option("--shadows", is_flag=True,
