@@ -1255,7 +1255,7 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
                                         rim_line=rim_line, passes=select))
         except ProcessingError:
             continue
-    limit = max(2.0, 0.01 * c.r) + (max(RIM_STARTS) * unit if encoding == "linear" else 0.0)
+    limit = max(2.0, 0.01 * c.r) + max(starts) * unit
     fits = [f for f in fits if np.isfinite([f[0].cx, f[0].cy, f[0].r]).all() and np.isfinite(f[3]["rim_rms_px"])
             and np.hypot(f[0].cx - c.cx, f[0].cy - c.cy) <= limit and abs(f[0].r - c.r) <= limit]
     if not fits:
