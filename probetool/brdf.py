@@ -162,15 +162,19 @@ def neubelt_visibility(n_dot_v, n_dot_l):
 # ----------------------------------------------------------------------------- sampling
 
 
+def reverse_bits32(x: np.ndarray) -> np.ndarray:
+    """Bit reversal of uint32 values."""
+    x = np.asarray(x, dtype=np.uint32)
+    for shift, mask in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF)):
+        s, m = np.uint32(shift), np.uint32(mask)
+        x = ((x >> s) & m) | ((x & m) << s)
+    return (x >> np.uint32(16)) | (x << np.uint32(16))
+
+
 def radical_inverse_base2(i) -> np.ndarray:
     """Van der Corput radical inverse in base 2 of non-negative integers (32-bit reversal)."""
-    b = np.asarray(i, dtype=np.uint64) & np.uint64(0xFFFFFFFF)
-    b = ((b << np.uint64(16)) | (b >> np.uint64(16))) & np.uint64(0xFFFFFFFF)
-    b = ((b & np.uint64(0x55555555)) << np.uint64(1)) | ((b & np.uint64(0xAAAAAAAA)) >> np.uint64(1))
-    b = ((b & np.uint64(0x33333333)) << np.uint64(2)) | ((b & np.uint64(0xCCCCCCCC)) >> np.uint64(2))
-    b = ((b & np.uint64(0x0F0F0F0F)) << np.uint64(4)) | ((b & np.uint64(0xF0F0F0F0)) >> np.uint64(4))
-    b = ((b & np.uint64(0x00FF00FF)) << np.uint64(8)) | ((b & np.uint64(0xFF00FF00)) >> np.uint64(8))
-    return b.astype(np.float64) / 4294967296.0
+    b = (np.asarray(i, dtype=np.uint64) & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+    return reverse_bits32(b).astype(np.float64) / 4294967296.0
 
 
 def hammersley(n: int) -> np.ndarray:
@@ -182,6 +186,39 @@ def hammersley(n: int) -> np.ndarray:
         raise ValueError("need at least one sample")
     i = np.arange(n)
     return np.stack([(i + 0.5) / n, radical_inverse_base2(i)], axis=-1)
+
+
+def sobol_2d(index) -> np.ndarray:
+    """Points (N, 2) in [0, 1)² of the 2-D Sobol (0, 2)-sequence at integer indices: x = Φ₂(i), the
+    base-2 radical inverse, y = the second Sobol coordinate, whose generator matrix is Pascal's
+    triangle mod 2 (Sobol' 1967; Kollig & Keller 2002). Every block of 2^m points starting at a
+    multiple of 2^m is a (0, m, 2)-net: each elementary interval of area 2^−m holds one point."""
+    i = np.asarray(index, dtype=np.uint64).ravel()
+    x = reverse_bits32((i & np.uint64(0xFFFFFFFF)).astype(np.uint32)).astype(np.uint64)
+    y = np.zeros_like(i)
+    v = np.uint64(1 << 31)
+    for bit in range(32):
+        on = ((i >> np.uint64(bit)) & np.uint64(1)).astype(bool)
+        y ^= np.where(on, v, np.uint64(0))
+        v ^= v >> np.uint64(1)
+    return np.stack([x, y], axis=-1).astype(np.float64) / 2.0 ** 32
+
+
+def pixel_shifts(pixel, seed: int, stream: int = 0) -> np.ndarray:
+    """Cranley–Patterson shifts (P, 2) in [0, 1)² that depend only on (pixel id, seed, stream): the same
+    rotation for every sub-pixel pass of a pixel (SplitMix64 hashing, Steele et al. 2014)."""
+    def mix(z):
+        z = z + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+    key = mix(np.array([(int(seed) & 0xFFFFFFFF) | ((int(stream) & 0xFFFF) << 32)], dtype=np.uint64))
+    ids = np.asarray(pixel, dtype=np.uint64).ravel()
+    first = mix(ids * np.uint64(2) ^ key)
+    second = mix(ids * np.uint64(2) + np.uint64(1) ^ key)
+    bits = np.stack([first, second], axis=-1) >> np.uint64(11)  # 53 bits: exact in float64, < 1
+    return bits.astype(np.float64) * 2.0 ** -53
 
 
 def sample_ggx_half_vector(u1, u2, alpha) -> np.ndarray:

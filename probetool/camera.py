@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from probetool.atomic import read_json
+from probetool.brdf import pixel_shifts, reverse_bits32, sobol_2d  # noqa: F401  (reverse_bits32 re-exported)
 from probetool.errors import InputError
 
 
@@ -101,15 +102,6 @@ def check_spp(spp) -> int:
     return int(spp)
 
 
-def reverse_bits32(x: np.ndarray) -> np.ndarray:
-    """Bit reversal of uint32 values."""
-    x = np.asarray(x, dtype=np.uint32)
-    for shift, mask in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF)):
-        s, m = np.uint32(shift), np.uint32(mask)
-        x = ((x >> s) & m) | ((x & m) << s)
-    return (x >> np.uint32(16)) | (x << np.uint32(16))
-
-
 def owen_scramble(bits: np.ndarray, seed: np.ndarray) -> np.ndarray:
     """Hash-based nested uniform (Owen) scramble of 32-bit fixed-point values in [0, 1), one seed each
     (Burley 2020, "Practical Hash-based Owen Scrambling", JCGT 9(4), after Laine & Karras 2011).
@@ -131,8 +123,6 @@ def _laine_karras(reversed_bits, seed: np.ndarray) -> np.ndarray:
 
 def _pixel_seeds(ids: np.ndarray, seed: int) -> np.ndarray:
     """(P, 3) uint32 scramble seeds of pixels ``ids``: x, y and the pass shuffle."""
-    from probetool.shading import pixel_shifts
-
     to_bits = lambda u: (u * 2.0 ** 32).astype(np.uint64).astype(np.uint32)  # noqa: E731  (exact: u = k·2^−53)
     out = np.empty((len(ids), 3), dtype=np.uint32)
     out[:, :2] = to_bits(pixel_shifts(ids, seed, SUBPIXEL_STREAMS[0]))
@@ -151,8 +141,6 @@ def _image_seeds(width: int, height: int, seed: int) -> np.ndarray:
 @functools.lru_cache(maxsize=16)
 def _reversed_sobol(spp: int) -> np.ndarray:
     """Bit-reversed 32-bit coordinates (spp, 2) of the first ``spp`` Sobol points (read-only)."""
-    from probetool.shading import sobol_2d
-
     table = reverse_bits32((sobol_2d(np.arange(spp)) * 2.0 ** 32).astype(np.uint64).astype(np.uint32))
     table.setflags(write=False)
     return table
@@ -164,8 +152,8 @@ def pass_offsets(spp: int, sample_pass: int, width: int, height: int, pixels: np
     the row-major pixel ids ``pixels`` (id = row·W + column).
 
     ``spp`` = 1 is the pixel centre. Otherwise each pixel p takes the first ``spp`` points of the 2-D Sobol
-    (0, 2)-sequence (:func:`probetool.shading.sobol_2d`), Owen-scrambled with its own seeds
-    (:func:`owen_scramble`; seeds hashed from (p, ``seed``) by :func:`probetool.shading.pixel_shifts` on the
+    (0, 2)-sequence (:func:`probetool.brdf.sobol_2d`), Owen-scrambled with its own seeds
+    (:func:`owen_scramble`; seeds hashed from (p, ``seed``) by :func:`probetool.brdf.pixel_shifts` on the
     streams :data:`SUBPIXEL_STREAMS`, so every render is reproducible), and pass k reads point π_p(k), π_p a
     nested random permutation of the pass order (Burley's index shuffle; for spp = 2^m). For spp = 2^m each
     pixel's offsets are a (0, m, 2)-net — one point in every elementary interval of area 1/spp, in particular

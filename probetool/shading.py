@@ -73,6 +73,7 @@ from typing import Any, Callable
 import numpy as np
 
 from probetool import brdf, sh as shmod, sphere
+from probetool.brdf import pixel_shifts, sobol_2d  # noqa: F401  (sampling lives in brdf; re-exported)
 from probetool.camera import SUBPIXEL_SEED
 from probetool.cubemap import Cubemap, CubeAtlas, build_mip_chain
 from probetool.errors import InputError
@@ -676,23 +677,6 @@ def _point_visibility(shadows: ShadowRays, directions: np.ndarray, mask: np.ndar
     return shadows.visibility(d, mask=mask).astype(np.float64)
 
 
-def sobol_2d(index) -> np.ndarray:
-    """Points (N, 2) in [0, 1)² of the 2-D Sobol (0, 2)-sequence at integer indices: x = Φ₂(i), the
-    base-2 radical inverse, y = the second Sobol coordinate, whose generator matrix is Pascal's
-    triangle mod 2 (Sobol' 1967; Kollig & Keller 2002). Every block of 2^m points starting at a
-    multiple of 2^m is a (0, m, 2)-net: each elementary interval of area 2^−m holds one point."""
-    i = np.asarray(index, dtype=np.uint64).ravel()
-    x = np.zeros_like(i)
-    y = np.zeros_like(i)
-    v = np.uint64(1 << 31)
-    for bit in range(32):
-        on = ((i >> np.uint64(bit)) & np.uint64(1)).astype(bool)
-        x |= np.where(on, np.uint64(1 << (31 - bit)), np.uint64(0))
-        y ^= np.where(on, v, np.uint64(0))
-        v ^= v >> np.uint64(1)
-    return np.stack([x, y], axis=-1).astype(np.float64) / 2.0 ** 32
-
-
 @functools.lru_cache(maxsize=64)
 def pass_sample_set(count: int, sample_pass: int = 0) -> np.ndarray:
     """The K = ``count`` 2-D sample points of sub-pixel pass ``sample_pass``: points [pK, (p + 1)K) of
@@ -701,23 +685,6 @@ def pass_sample_set(count: int, sample_pass: int = 0) -> np.ndarray:
     points = sobol_2d(np.arange(sample_pass * count, (sample_pass + 1) * count))
     points.setflags(write=False)
     return points
-
-
-def pixel_shifts(pixel, seed: int, stream: int = 0) -> np.ndarray:
-    """Cranley–Patterson shifts (P, 2) in [0, 1)² that depend only on (pixel id, seed, stream): the same
-    rotation for every sub-pixel pass of a pixel (SplitMix64 hashing, Steele et al. 2014)."""
-    def mix(z):
-        z = z + np.uint64(0x9E3779B97F4A7C15)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return z ^ (z >> np.uint64(31))
-
-    key = mix(np.array([(int(seed) & 0xFFFFFFFF) | ((int(stream) & 0xFFFF) << 32)], dtype=np.uint64))
-    ids = np.asarray(pixel, dtype=np.uint64).ravel()
-    first = mix(ids * np.uint64(2) ^ key)
-    second = mix(ids * np.uint64(2) + np.uint64(1) ^ key)
-    bits = np.stack([first, second], axis=-1) >> np.uint64(11)  # 53 bits: exact in float64, < 1
-    return bits.astype(np.float64) * 2.0 ** -53
 
 
 def _sample_plan(count: int, n: int, seed: int | None, pixel, sample_pass: int, stream: int):
