@@ -920,6 +920,9 @@ STEP_PASSES = 3
 BLUR_GRID_PX = 0.05
 """Grid of rim positions in the blur estimate (a coarser 0.1 px grid changes σ enough to move the rim)."""
 
+BLUR_QUANTILE = 0.25
+"""The rim's σ is this quantile of the per-profile widths (see :func:`estimate_rim_blur`)."""
+
 BLUR_WINDOW = (-0.5, 6.0)
 """Common window (t − t₀, pixels) on which the candidate blur widths are compared."""
 
@@ -1108,20 +1111,39 @@ def _step_profiles(pixels: np.ndarray, circle: Circle, n_angles: int, inner: flo
 
 
 def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linear", n_angles: int = 90) -> float:
-    """The rim's blur width σ (pixels): the candidate of STEP_SIGMAS whose blurred-step model
-    explains the profiles best on a common window t − t₀ ∈ [−0.5, 6] px (median over profiles
-    of the residual relative to the profile's spread in the window: scale-free)."""
+    """The rim's blur width σ (pixels), from the profiles whose edge is sharpest.
+
+    Each profile's blurred-step fit is compared over the candidate widths of STEP_SIGMAS on
+    a common window t − t₀ ∈ [−0.5, 6] px (residual relative to the profile's spread in the
+    window, scale-free); the profile's own σ is the minimum, refined by a parabola in log σ.
+    The ball's σ is the ``BLUR_QUANTILE`` of these: reflected detail just inside the rim
+    (a whole hemisphere is compressed into its last pixels) can only widen an edge, never
+    sharpen it, so the median over profiles overstates the blur — and the rim's fitted
+    position moves inward about one pixel per pixel of excess σ.
+    """
     p, w, t, _ = _step_profiles(pixels, circle, n_angles, 2.0, 8.0, encoding)
-    best, best_score = STEP_SIGMAS[0], np.inf
-    for sigma in STEP_SIGMAS:
+    sigmas = np.asarray(STEP_SIGMAS, float)
+    rel = np.full((sigmas.size, p.shape[0]), np.nan)
+    for i, sigma in enumerate(sigmas):
         fit = fit_blurred_steps(p, w, t, sigma, 1.0, window=BLUR_WINDOW, grid_px=BLUR_GRID_PX)
-        ok = np.isfinite(fit["offset"])
-        if np.count_nonzero(ok) < 12:
-            continue
-        score = float(np.median(fit["relative_residual"][ok]))
-        if score < best_score:
-            best, best_score = sigma, score
-    return float(best)
+        rel[i] = np.where(np.isfinite(fit["offset"]), fit["relative_residual"], np.nan)
+    ok = np.isfinite(rel).sum(axis=0) >= 3
+    if np.count_nonzero(ok) < 12:
+        return float(sigmas[0])
+    rel = np.where(np.isfinite(rel[:, ok]), rel[:, ok], np.inf)
+    j = np.argmin(rel, axis=0)
+    jj = np.clip(j, 1, sigmas.size - 2)
+    cols = np.arange(rel.shape[1])
+    a, b, c = rel[jj - 1, cols], rel[jj, cols], rel[jj + 1, cols]
+    x = np.log(sigmas)
+    with np.errstate(invalid="ignore"):  # a neighbour without a fit (∞): no parabola
+        den = a - 2.0 * b + c
+        good = np.isfinite(den) & (den > 0) & (j == jj)
+        frac = np.where(good, 0.5 * (a - c) / np.where(good, den, 1.0), 0.0)
+    frac = np.clip(frac, -1.0, 1.0)
+    step = np.where(frac >= 0, x[np.minimum(jj + 1, sigmas.size - 1)] - x[jj], x[jj] - x[jj - 1])
+    own = np.exp(x[j] + frac * step)
+    return float(np.quantile(own, BLUR_QUANTILE))
 
 
 def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) -> tuple[float, float] | None:

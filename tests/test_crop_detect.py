@@ -257,10 +257,10 @@ def _synth_captures(n, seed=5):
 
 def test_rim_step_model_on_synth_captures():
     """``synth`` captures (480×360, r 40…140 px, blur σ 0 / 0.7 / 1.5 px, noise), detection on the
-    unclipped HDR frame. Stated tolerances (measured 0.28 px and 0.47 %; edge points alone
-    0.45 px): median centre error ≤ 0.3 px and no worse than the edge points alone (the
-    previous method); median radius error ≤ 0.6 % — on these small balls (r < 140 px) the
-    rim is still found up to ~0.5 px inside when blurred."""
+    unclipped HDR frame. Stated tolerances (measured 0.17 px and 0.32 %, with the blur taken
+    from the sharpest quarter of the profiles; 0.28 px and 0.47 % from their median; edge
+    points alone 0.45 px): median centre error ≤ 0.25 px and no worse than the edge points
+    alone (the previous method); median radius error ≤ 0.45 %."""
     centre, centre_edges, radius = [], [], []
     for cap in _synth_captures(9):
         cx, cy, r = cap["truth"]
@@ -270,18 +270,18 @@ def test_rim_step_model_on_synth_captures():
         centre.append(np.hypot(d.circle.cx - cx, d.circle.cy - cy))
         centre_edges.append(np.hypot(e.circle.cx - cx, e.circle.cy - cy))
         radius.append(abs(d.circle.r - r) / r * 100)
-    assert np.median(centre) <= 0.3, centre
+    assert np.median(centre) <= 0.25, centre
     assert np.median(centre) <= np.median(centre_edges), (centre, centre_edges)
-    assert np.median(radius) <= 0.6, radius
+    assert np.median(radius) <= 0.45, radius
 
 
 def test_display_encoded_frames_and_bad_encoding():
     """The same captures as 8-bit sRGB frames (14–21 % of the pixels clipped), decoded before the
-    step fit with the clipped samples censored. Stated tolerances (measured 0.57 px and 0.73 %;
-    edge points alone 1.38 px and 0.59 %): median centre error ≤ 0.7 px and no worse than the
-    edge points alone, median radius error ≤ 0.8 %. (Nine small frames: on three other seeds of
-    12 captures the medians are 0.8–1.7 px and 0.95–1.01 %, as they were before the two-start
-    candidate refinement moved this seed's from 0.47 % to 0.73 %.) Unknown encodings are refused."""
+    step fit with the clipped samples censored. Stated tolerances (measured 0.54 px and 0.29 %;
+    0.57 px and 0.73 % with the blur from the median profile; edge points alone 1.38 px and
+    0.59 %): median centre error ≤ 0.7 px and no worse than the edge points alone, median
+    radius error ≤ 0.5 %. (Nine small frames: on three other seeds of 12 captures the medians
+    were 0.8–1.7 px and 0.95–1.01 % with the median-profile blur.) Unknown encodings are refused."""
     centre, centre_edges, radius = [], [], []
     caps = _synth_captures(9)
     for cap in caps:
@@ -292,7 +292,7 @@ def test_display_encoded_frames_and_bad_encoding():
         centre_edges.append(np.hypot(e.circle.cx - cx, e.circle.cy - cy))
         radius.append(abs(d.circle.r - r) / r * 100)
     assert np.median(centre) <= 0.7 and np.median(centre) <= np.median(centre_edges), (centre, centre_edges)
-    assert np.median(radius) <= 0.8, radius
+    assert np.median(radius) <= 0.5, radius
     with pytest.raises(InputError, match="encoding"):
         bd.detect_ball(caps[0]["frame"], encoding="gamma")
 
@@ -323,6 +323,23 @@ def test_synth_truth_and_detector_share_the_pixel_centre_convention(radius, blur
     cx, cy, r = cap["truth"]
     d = bd.refine_circle(cap["hdr"], bd.Circle(cx + 0.4, cy - 0.3, r + 0.5), step_model=False)
     assert abs(d.circle.r - r) < tol and np.hypot(d.circle.cx - cx, d.circle.cy - cy) < tol
+
+
+@pytest.mark.parametrize("blur,sigma_max", [(0.0, 0.8), (1.5, 1.45)])
+def test_noise_does_not_widen_the_rim_blur_estimate(blur, sigma_max):
+    """A pure step (uniform environment) with the benchmark's shot/read noise, r 50 and 150 px:
+    noise widens some profiles' best-fitting edge, and the rim's fitted position moves inward
+    about a pixel per pixel of excess σ. From the sharpest quarter of the profiles σ stays
+    ≤ 0.8 px unblurred (zero-bias value 0.5; measured 0.65–0.76, the median profile gave
+    0.78–0.95) and ≤ 1.45 px at a 1.5 px blur (zero-bias 1.45; measured 1.16–1.38, the median
+    gave 2.05–2.5); refined from a circle 0.8 px inside, the radius lands within 0.5 px
+    (measured −0.11…−0.44 px; −0.43…−1.75 px before)."""
+    for seed, radius in ((1, 50.0), (2, 150.0)):
+        cap = _uniform_capture(radius, blur, noise=True, seed=seed)
+        cx, cy, r = cap["truth"]
+        assert bd.estimate_rim_blur(cap["hdr"], bd.Circle(cx, cy, r - 0.4)) <= sigma_max
+        d = bd.refine_circle(cap["hdr"], bd.Circle(cx + 0.4, cy - 0.3, r - 0.8))
+        assert abs(d.circle.r - r) < 0.5 and np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.2
 
 
 def test_work_image_downscales_large_frames_by_an_exact_integer_factor():
@@ -381,14 +398,15 @@ def test_24_megapixel_detection_time():
 def test_full_resolution_stages_read_a_luminance_region_only():
     """Frames larger than the work size are refined on the luminance of a region around each
     candidate (``luminance_region``): the answer is the same as on the luminance frame itself
-    (profiles are linear in the pixels, so luminance commutes with sampling; 1e-3 px), and
-    in the frame's own coordinates (within 0.3 px of the truth)."""
+    (profiles are linear in the pixels, so luminance commutes with sampling; 0.05 px, since
+    float32 rounding may flip which of the rim step's near-equal starts wins), and in the
+    frame's own coordinates (within 0.3 px of the truth)."""
     rng = np.random.default_rng(12)
     w, h, cx, cy, r = 1600, 1200, 1012.6, 530.3, 210.4
     img = render_ortho_ball(w, h, cx, cy, r, background=smooth_noise(h, w, rng), ss=4)
     rgb = bd.detect_ball(img)
     grey = bd.detect_ball(bd.luminance(img))
-    assert np.allclose(rgb.circle.as_list(), grey.circle.as_list(), atol=1e-3)
+    assert np.allclose(rgb.circle.as_list(), grey.circle.as_list(), atol=0.05)
     assert np.hypot(rgb.circle.cx - cx, rgb.circle.cy - cy) < 0.3 and abs(rgb.circle.r - r) < 0.3
     region, x0, y0 = bd.luminance_region(img, bd.Circle(cx, cy, r))
     assert region.ndim == 2 and x0 > 0 and y0 > 0 and region.shape[0] < h
