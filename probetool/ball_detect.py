@@ -942,6 +942,9 @@ RIM_MIN_SUPPORT = 0.6
 RIM_SELECT_PASSES = 1
 """Rim-step passes run from every start before the winner is chosen and refined alone."""
 
+RIM_SELECT_GRID_PX = 0.1
+"""Spacing of the rim-position grid in the passes that only choose among the starts."""
+
 RIM_LINE = True
 """Tie every profile's rim value to its background by one line for the whole ball,
 rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
@@ -1188,8 +1191,8 @@ def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) 
 
 
 def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linear", sigma: float | None = None,
-                    passes: int = STEP_PASSES, rim_line: bool | None = None,
-                    reach: float | None = None) -> tuple[Circle, np.ndarray, np.ndarray, dict]:
+                    passes: int = STEP_PASSES, rim_line: bool | None = None, reach: float | None = None,
+                    grid_px: float = STEP_GRID_PX) -> tuple[Circle, np.ndarray, np.ndarray, dict]:
     """Sub-pixel circle from the blurred-step model of :func:`fit_blurred_steps` on full-resolution
     profiles (linear luminance; sRGB-decoded when ``encoding == "display"``).
 
@@ -1219,10 +1222,10 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
                                             reach + 4.0 * sigma + 2.5, encoding)
         line = None
         if rim_line:  # the ball's rim line from free fits on these profiles
-            free = fit_blurred_steps(prof, w, t, sigma, reach)
+            free = fit_blurred_steps(prof, w, t, sigma, reach, grid_px=grid_px)
             ok = np.isfinite(free["offset"])
             line = fit_rim_line(free["level"][ok], (free["level"] + free["delta"])[ok])
-        fit = fit_blurred_steps(prof, w, t, sigma, reach, rim_line=line)
+        fit = fit_blurred_steps(prof, w, t, sigma, reach, rim_line=line, grid_px=grid_px)
         snr = np.abs(fit["delta"]) / np.maximum(fit["rms"], 1e-30)
         ok = (np.isfinite(fit["offset"]) & np.isfinite(snr) & (snr >= 4.0)
               & (np.abs(fit["delta"]) >= 0.03 * np.abs(fit["level"])))
@@ -1251,7 +1254,8 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     The step model converges only within about a pixel of the rim, and the edge-point circle
     tends to sit inside it (on the first bright reflected feature), so it is started from
     that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r) (linear pixels; display
-    frames: one start), sigma estimated once. After ``RIM_SELECT_PASSES`` passes from each,
+    frames: one start), sigma estimated once. After ``RIM_SELECT_PASSES`` passes from each
+    (on a ``RIM_SELECT_GRID_PX`` grid: choosing needs less than finishing),
     the fit whose edge points agree best with their circle (least residual RMS, among fits
     that keep at least ``RIM_MIN_SUPPORT`` of the best-supported fit's inlier profiles) wins
     — profiles converge on one circle only at the rim itself — and alone runs the remaining
@@ -1274,7 +1278,8 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     for grow in starts:
         try:
             fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
-                                        rim_line=rim_line, passes=select))
+                                        rim_line=rim_line, passes=select,
+                                        grid_px=RIM_SELECT_GRID_PX if len(starts) > 1 else STEP_GRID_PX))
         except ProcessingError:
             continue
     limit = max(2.0, 0.01 * c.r) + max(starts) * unit
