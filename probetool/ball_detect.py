@@ -25,8 +25,10 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    display-encoded frames, clipped samples censored) by fitting, per profile, a blurred
    step over a linear background plus the √depth variation of the reflection just inside
    the rim, on a window that reaches only a fraction of a pixel inside the rim hypothesis
-   (:func:`fit_blurred_steps`); the blur width σ is estimated once per image
-   (:func:`estimate_rim_blur`). Then robust geometric circle fit, re-centred profiles,
+   (:func:`fit_blurred_steps`); the blur width σ is estimated once per image, from the
+   sharpest quarter of the profiles (:func:`estimate_rim_blur`: reflected detail and noise
+   only widen an edge, and excess σ moves the rim inward about one-for-one). Then robust
+   geometric circle fit, re-centred profiles,
    repeat. Maximum-gradient edges (step 2) sit 0.3–0.5 px inside the rim on average,
    because just inside it the reflection is compressed into rings parallel to the rim,
    often stronger edges than the rim itself.

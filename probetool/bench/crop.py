@@ -396,11 +396,17 @@ def run(quick: bool, out_dir: Path) -> str:
               "so the visible edge is the first bright reflected feature, a few tenths of a pixel inside the "
               "silhouette, and that depth grows with r (a bias in per cent, not in pixels). The same happens in "
               "the perspective captures, where the rim reflects exactly what lies beside it. The rim-step model (one start, "
-              "as the table runs it) adds a bias of its own on a pure step: up to 0.4 px inward without noise, and "
-              "0.25–1.0 px inward with the benchmark's noise, where the edge points stay within 0.07 px (its score is a ratio of residuals over "
-              "a window that moves with the rim hypothesis; which part of that makes it noise-biased was not "
-              "isolated: an explained-sum-of-squares score on the same windows was far worse); a fixed-window step model with a maximum-likelihood blur width is unbiased on pure steps "
-              "(±0.03 px, tried) but was worse on the textured maps, so the detector keeps the rim-step model.", ""]
+              "as the table runs it) is biased on a pure step where the edge points stay within 0.07 px, and the bias "
+              "follows the blur width σ it is given: its window reaches only a fraction of a pixel inside the rim, so "
+              "it fits mostly the step's outer tail, and a σ that is too large puts the step inward, one too small "
+              "outward (noise-free, r = 150 px, blur 1.5 px: +0.82, +0.25, −0.09, −0.36 px at σ = 1.3, 1.5, 1.6, "
+              "1.7; zero near √(1.5² + 0.5²) = 1.58, the pixel footprint and bilinear sampling adding about 0.5 px). "
+              "σ is taken from the sharpest quarter of the profiles, because reflected detail and noise only widen "
+              "an edge: on the textured and noisy captures this is what cut the inward bias (the median profile "
+              "overstated σ by 0.2–1 px), but on a noise-free pure step it can fall below the true width (1.40 from "
+              "this start: the +0.74 px above). A window symmetric about the rim is insensitive to σ on pure steps "
+              "and a fixed window with a maximum-likelihood σ is unbiased there (±0.03 px), but both were worse on "
+              "the textured maps, so the detector keeps the short inner window.", ""]
     lines += [f"24 MP frame (6000×4000, ball r = {big['r']:.0f} px): detection {big['seconds']:.3f} s wall, "
               f"{big['cpu']:.3f} s CPU (median of {big['repeats']}; load average {_load():.1f} on this machine), centre error {big['centre_err']:.3f} px, radius error "
               f"{big['radius_err_pct']:.3f} %. Target ≤ 0.5 s.", ""]
