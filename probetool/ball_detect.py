@@ -27,7 +27,7 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    the rim, on a window that reaches only a fraction of a pixel inside the rim hypothesis
    (:func:`fit_blurred_steps`); the blur width σ is estimated once per image, from the
    sharpest quarter of the profiles (:func:`estimate_rim_blur`: reflected detail and noise
-   only widen an edge, and excess σ moves the rim inward about one-for-one). Then robust
+   only widen an edge, and excess σ moves the rim inward). Then robust
    geometric circle fit, re-centred profiles,
    repeat. Maximum-gradient edges (step 2) sit 0.3–0.5 px inside the rim on average,
    because just inside it the reflection is compressed into rings parallel to the rim,
@@ -1124,7 +1124,8 @@ def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linea
     The ball's σ is the ``BLUR_QUANTILE`` of these: reflected detail just inside the rim
     (a whole hemisphere is compressed into its last pixels) can only widen an edge, never
     sharpen it, so the median over profiles overstates the blur — and the rim's fitted
-    position moves inward about one pixel per pixel of excess σ.
+    position moves inward by one (noisy) to four (noise-free) pixels per pixel of excess σ.
+    On a noise-free pure step the quantile can fall below the true width (outward bias).
     """
     p, w, t, _ = _step_profiles(pixels, circle, n_angles, 2.0, 8.0, encoding)
     sigmas = np.asarray(STEP_SIGMAS, float)
@@ -1205,6 +1206,8 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
     estimated by :func:`estimate_rim_blur` when not given. With ``rim_line`` (default:
     ``RIM_LINE`` for linear pixels) each pass first fits free steps, takes the ball's rim line
     through them (:func:`fit_rim_line`) and locates the rim on every profile with it.
+
+    ``grid_px`` is the spacing of the rim-position grid of :func:`fit_blurred_steps`.
 
     Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms, reach).
     """
