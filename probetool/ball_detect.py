@@ -42,15 +42,17 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    circles 4 % larger, smaller and shifted; a restart replaces it only when it scores
    clearly higher *and* fits the same ball (:func:`_best_of_restarts`).
 
-Known limit (measured in ``docs/benchmarks/crop.md``): the radius comes out 0.3–0.5 % small
-on textured environments even when refinement starts on the exact circle. The outermost
-fraction of a pixel of a mirror ball reflects directions within a few degrees of the grazing
-ray (angle α at depth δ = r·α²/8), often as dark as the background beside it, so the visible
-edge is the first bright reflected feature a few tenths of a pixel inside the silhouette.
+Known limits (measured in ``docs/benchmarks/crop.md``): the edge points come out about
+0.5 % of r small on textured environments even when refinement starts on the exact circle.
+The outermost fraction of a pixel of a mirror ball reflects directions within a few degrees
+of the grazing ray (angle α at depth δ = r·α²/8), often as dark as the background beside it,
+so the strongest edge is the first bright reflected feature a few tenths of a pixel inside
+the silhouette; the rim-step model removes most of that (−0.06 % from the exact circle).
 Pixel conventions are not the cause: on a uniform environment (a pure step) the edge points
-land on the truth to 0.02 px. The rim-step model adds its own bias on pure steps (±0.4 px
-noise-free, 0.3–0.9 px inward with the benchmark's photon noise), which is why its result is
-only accepted within max(2 px, 1 % r) of the edge-point circle.
+land on the truth to 0.02 px. The rim-step model's position follows the blur width σ it is
+given (a σ too large moves it inward, too small outward), so on a pure step it is off by up
+to 0.4 px with noise and 0.7 px without; its result is accepted only within
+max(2 px, 1 % r) beyond its largest start.
 
 Coordinates: continuous image coordinates with the top-left corner of the frame at (0, 0)
 and x to the right, y down, so pixel (row i, column j) has its centre at (j + ½, i + ½)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from probetool.bench import pyplot
+from probetool.errors import ProbeError
 
 COMMAND = "probetool bench --only crop"
 
@@ -153,7 +154,7 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
             try:
                 det = ball_detect.detect_ball(image, encoding=encoding, step_model=step_model)
                 found = (det.circle.cx, det.circle.cy, det.circle.r)
-            except Exception:  # a miss counts as a miss, not a crash of the benchmark
+            except ProbeError:  # a miss counts as a miss, not a crash of the benchmark
                 found = None
             rows[name].append(_errors(found, cx, cy, r, time.perf_counter() - t0))
         if len(names) > 2:
@@ -181,7 +182,6 @@ def _photometric_rows(cases: list[dict]) -> tuple[dict, dict]:
     calibration. Returns (rows, counts of refusals by reason and of corrections applied).
     """
     from probetool import ball_detect, unwrap
-    from probetool.errors import ProbeError
     from probetool.image import HDRImage
 
     rows = {n: [] for n in PHOTOMETRIC}
@@ -193,7 +193,7 @@ def _photometric_rows(cases: list[dict]) -> tuple[dict, dict]:
         t0 = time.perf_counter()
         try:
             det = ball_detect.detect_ball(cap["hdr"], encoding="linear")
-        except Exception:  # a detection miss is a miss of both rows
+        except ProbeError:  # a detection miss is a miss of both rows
             for name in PHOTOMETRIC:
                 rows[name].append(_errors(None, cx, cy, r, time.perf_counter() - t0))
             continue
@@ -390,12 +390,14 @@ def run(quick: bool, out_dir: Path) -> str:
     lines += ["Where the inward radius bias comes from (pixel convention, pure-step bias, and the rim seen "
               "from the exact circle):", ""] + check + [
               "", "The pixel convention is shared (edge points land on the truth of a pure step). On the textured "
-              "maps even a refinement started *on the exact circle* ends inside it: the outermost fraction of a pixel "
+              "maps the edge points end inside the silhouette even when started *on the exact circle* (the "
+              "second-last row): the outermost fraction of a pixel "
               "of a mirror ball reflects directions within a few degrees of the grazing ray (an angle α at depth "
               "δ = r·α²/8), which in these maps is often as dark as, or darker than, the background beside the ball, "
-              "so the visible edge is the first bright reflected feature, a few tenths of a pixel inside the "
+              "so the strongest edge is the first bright reflected feature, a few tenths of a pixel inside the "
               "silhouette, and that depth grows with r (a bias in per cent, not in pixels). The same happens in "
-              "the perspective captures, where the rim reflects exactly what lies beside it. The rim-step model (one start, "
+              "the perspective captures, where the rim reflects exactly what lies beside it. The rim-step model, "
+              "which fits the step itself, removes most of that (last row). The rim-step model (one start, "
               "as the table runs it) is biased on a pure step where the edge points stay within 0.07 px, and the bias "
               "follows the blur width σ it is given: its window reaches only a fraction of a pixel inside the rim, so "
               "it fits mostly the step's outer tail, and a σ that is too large puts the step inward, one too small "
