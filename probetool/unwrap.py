@@ -161,9 +161,9 @@ def cone_outline_circle(axis: np.ndarray, beta: float, focal_px: float, principa
     cone from a circle, so the two agree exactly on the radial line (an off-axis outline
     is an ellipse; this is its major axis)."""
     axis = sphere.normalize(np.asarray(axis, np.float64))
-    x0, y0 = _project(axis, focal_px, principal)
-    off = np.array([x0 - principal[0], principal[1] - y0, 0.0])  # camera frame, y up
-    radial = off if np.linalg.norm(off) > 1e-9 * focal_px else np.array([1.0, 0.0, 0.0])
+    radial = np.array([axis[0], axis[1], 0.0])  # the image's radial direction, camera frame
+    if np.hypot(axis[0], axis[1]) < 1e-9:
+        radial = np.array([1.0, 0.0, 0.0])
     u = sphere.normalize(radial - (radial @ axis) * axis)
     p1 = _project(np.cos(beta) * axis - np.sin(beta) * u, focal_px, principal)
     p2 = _project(np.cos(beta) * axis + np.sin(beta) * u, focal_px, principal)
@@ -644,9 +644,10 @@ def shifted_geometry(geom: BallGeometry, dx: float, dy: float, dr: float) -> Bal
     circle = Circle(c.cx + dx, c.cy + dy, c.r + dr)
     if geom.camera == "ortho":
         return replace(geom, circle=circle)
-    f, (px, py) = geom.focal_px, geom.principal
+    f = geom.focal_px
     axis = -geom.ball_to_camera[:, 2]
-    ax, ay = px + f * axis[0] / -axis[2] + dx, py - f * axis[1] / -axis[2] + dy
+    ax, ay = _project(axis, f, geom.principal)
+    ax, ay = ax + dx, ay + dy
     beta = np.arctan(np.tan(np.arcsin(geom.radius_over_distance)) + dr / f)
     return replace(geom, circle=circle, radius_over_distance=float(np.sin(beta)),
                    ball_to_camera=_rotation_z_to(-_pixel_ray(ax, ay, f, geom.principal)))

@@ -175,8 +175,9 @@ def _photometric_rows(cases: list[dict]) -> tuple[dict, dict]:
     The path of ``probetool crop --camera perspective --calibrate-reflectance auto`` with the
     capture's true focal length: :func:`~probetool.ball_detect.detect_ball` on the HDR frame,
     :func:`~probetool.unwrap.image_geometry` (line of sight fitted to the inlier edge points),
-    :func:`~probetool.unwrap.calibrate_reflectance` on the whole frame, then the circle moved by
-    its ``geometry_correction_px`` (dx, dy, dr), as the command reports it. Where the calibration
+    :func:`~probetool.unwrap.calibrate_reflectance` on the whole frame, then the geometry's outline
+    moved by its ``geometry_correction_px`` (dx, dy, dr) through
+    :func:`~probetool.unwrap.shifted_geometry`, as the command reports it. Where the calibration
     refuses (too few rim pixels reflect the frame, disagreeing rim, unphysical R) the command
     fails: a miss in the first row, the uncorrected detection in the second. Time: detection +
     calibration. Returns (rows, counts of refusals by reason and of corrections applied).
@@ -205,7 +206,8 @@ def _photometric_rows(cases: list[dict]) -> tuple[dict, dict]:
             cal = unwrap.calibrate_reflectance(image.rgb(), geom, focal_px=geom.focal_px, edge_px=unwrap.EDGE_PX)
             unwrap.physical_reflectance(cal.reflectance)
             dx, dy, dr = cal.geometry_correction_px
-            found = (c.cx + dx, c.cy + dy, c.r + dr)
+            corrected = unwrap.shifted_geometry(geom, dx, dy, dr).circle  # what the command reports
+            found = (corrected.cx, corrected.cy, corrected.r)
             counts["corrected"] += 1
             counts["correction_px"].append(float(np.hypot(dx, dy)))
             counts["samples"].append(cal.samples)
