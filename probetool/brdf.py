@@ -194,14 +194,13 @@ def sobol_2d(index) -> np.ndarray:
     triangle mod 2 (Sobol' 1967; Kollig & Keller 2002). Every block of 2^m points starting at a
     multiple of 2^m is a (0, m, 2)-net: each elementary interval of area 2^−m holds one point."""
     i = np.asarray(index, dtype=np.uint64).ravel()
-    x = reverse_bits32((i & np.uint64(0xFFFFFFFF)).astype(np.uint32)).astype(np.uint64)
     y = np.zeros_like(i)
     v = np.uint64(1 << 31)
     for bit in range(32):
         on = ((i >> np.uint64(bit)) & np.uint64(1)).astype(bool)
         y ^= np.where(on, v, np.uint64(0))
         v ^= v >> np.uint64(1)
-    return np.stack([x, y], axis=-1).astype(np.float64) / 2.0 ** 32
+    return np.stack([radical_inverse_base2(i), y.astype(np.float64) / 2.0 ** 32], axis=-1)
 
 
 def pixel_shifts(pixel, seed: int, stream: int = 0) -> np.ndarray:
@@ -266,6 +265,22 @@ def local_to_world(local, n) -> np.ndarray:
     t, b = tangent_frame(n)
     n = np.asarray(n, dtype=np.float64)
     return local[..., 0:1] * t + local[..., 1:2] * b + local[..., 2:3] * n
+
+
+def cosine_directions(xi, n) -> tuple[np.ndarray, np.ndarray]:
+    """Cosine-distributed directions about unit normals n from uniforms xi (…, 2) in [0, 1)²:
+    (directions (…, 3), cos θ (…)), n broadcasting against xi[..., 0] (e.g. (P, 1, 3) for xi (P, K, 2)).
+
+    Malley's method: a uniform point of the unit disk, radius √ξ₀ and angle 2πξ₁, lifted to the
+    hemisphere, cos θ = √(1 − ξ₀), so the pdf is cos θ/π (Pharr, Jakob & Humphreys, PBRT 3rd ed. §13.6.3);
+    the local +Z is turned onto n by :func:`local_to_world`.
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    radius = np.sqrt(xi[..., 0])
+    phi = 2.0 * np.pi * xi[..., 1]
+    cos_t = np.sqrt(np.maximum(1.0 - xi[..., 0], 0.0))
+    local = np.stack([radius * np.cos(phi), radius * np.sin(phi), cos_t], axis=-1)
+    return local_to_world(local, n), cos_t
 
 
 # ----------------------------------------------------------------------------- split sum

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from probetool.atomic import read_json
-from probetool.brdf import pixel_shifts, reverse_bits32, sobol_2d  # noqa: F401  (reverse_bits32 re-exported)
+from probetool.brdf import pixel_shifts, reverse_bits32, sobol_2d
 from probetool.errors import InputError
 
 
@@ -173,7 +173,7 @@ def pass_offsets(spp: int, sample_pass: int, width: int, height: int, pixels: np
     seeds = _image_seeds(int(width), int(height), int(seed)) if ids is None else _pixel_seeds(ids, int(seed))
     table = _reversed_sobol(spp)
     if spp & (spp - 1) == 0:  # the low m bits of a nested scramble of k < 2^m are a permutation of 0…2^m − 1
-        index = reverse_bits32(_laine_karras(reverse_bits32(np.uint32(k)), seeds[:, 2])) & np.uint32(spp - 1)
+        index = owen_scramble(np.uint32(k), seeds[:, 2]) & np.uint32(spp - 1)
         points = table[index]
     else:
         points = np.broadcast_to(table[k], (len(seeds), 2))
@@ -182,12 +182,6 @@ def pass_offsets(spp: int, sample_pass: int, width: int, height: int, pixels: np
         out[:, d] = reverse_bits32(_laine_karras(points[:, d], seeds[:, d]))
     out *= 2.0 ** -32
     return out.reshape(shape)
-
-
-def subpixel_offsets(spp: int, pixel: int = 0, seed: int = SUBPIXEL_SEED) -> np.ndarray:
-    """All ``spp`` offsets (spp, 2) of one pixel (row-major id ``pixel``), in pass order (:func:`pass_offsets`)."""
-    spp = check_spp(spp)
-    return np.stack([pass_offsets(spp, k, 1, 1, pixels=[pixel], seed=seed)[0] for k in range(spp)])
 
 
 def primary_rays(camera: Camera, spp: int = 1, seed: int = SUBPIXEL_SEED) -> tuple[np.ndarray, np.ndarray]:

@@ -174,7 +174,8 @@ def ambient_occlusion(caster: RayCaster, gbuffer: GBuffer, samples: int = 16, ma
                       seed: int = 1, points: np.ndarray | None = None) -> np.ndarray:
     """Ray-traced ambient occlusion: the cosine-weighted fraction of the hemisphere around the
     shading normal that sees no geometry, ∫ V(l) (n·l)/π dl, estimated with ``samples``
-    cosine-distributed rays per hit (a rotated 2-D point set, Malley's method). (hits,) in [0, 1].
+    cosine-distributed rays per hit (a rotated 2-D point set, :func:`probetool.brdf.cosine_directions`)
+    traced as :class:`ShadowRays`. (hits,) in [0, 1].
     """
     ao = np.ones(gbuffer.hits)
     rows = np.arange(gbuffer.hits)
@@ -182,31 +183,20 @@ def ambient_occlusion(caster: RayCaster, gbuffer: GBuffer, samples: int = 16, ma
         return ao
     if points is None:
         points = brdf.hammersley(samples)
-    offset = 1e-4 * caster.radius
-    for start in range(0, rows.size, max(1, CHUNK // samples)):
-        r = rows[start:start + max(1, CHUNK // samples)]
-        nrm = gbuffer.normal[r]
-        t, b = brdf.tangent_frame(nrm)
-        xi = _rotated_points(points, len(r), seed + start)
-        radius = np.sqrt(xi[..., 0])
-        phi = 2.0 * np.pi * xi[..., 1]
-        lx, ly = radius * np.cos(phi), radius * np.sin(phi)
-        lz = np.sqrt(np.maximum(0.0, 1.0 - xi[..., 0]))
-        dirs = t[:, None] * lx[..., None] + b[:, None] * ly[..., None] + nrm[:, None] * lz[..., None]
-        # Rays below the geometric surface would start inside the mesh: count them as occluded.
-        below = np.einsum("nkc,nc->nk", dirs, gbuffer.geometric_normal[r]) <= 0.0
-        origin = gbuffer.position[r] + offset * gbuffer.geometric_normal[r]
-        occ = caster.occluded(np.repeat(origin, samples, axis=0), dirs.reshape(-1, 3), max_distance)
-        occ = occ.reshape(len(r), samples) | below
-        ao[r] = 1.0 - occ.mean(axis=1)
+    shadows = ShadowRays.from_gbuffer(caster, gbuffer)
+    step = max(1, CHUNK // samples)
+    for start in range(0, rows.size, step):
+        r = rows[start:start + step]
+        dirs, _ = brdf.cosine_directions(_rotated_points(points, len(r), seed + start), gbuffer.normal[r][:, None, :])
+        occluded = shadows.subset(r).visibility(dirs, max_distance=max_distance) == 0.0
+        ao[r] = 1.0 - occluded.mean(axis=1)
     return ao
 
 
 def directional_visibility(caster: RayCaster, gbuffer: GBuffer, directions: np.ndarray,
                            max_distance: float | None = None) -> np.ndarray:
     """Visibility (hits, K) of directions (hits, K, 3) from each hit point (1 = the environment is seen)."""
-    return ShadowRays(caster, gbuffer.position, gbuffer.geometric_normal).visibility(
-        directions, max_distance=max_distance).astype(np.float64)
+    return ShadowRays.from_gbuffer(caster, gbuffer).visibility(directions, max_distance=max_distance).astype(np.float64)
 
 
 @dataclass

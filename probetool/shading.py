@@ -41,10 +41,14 @@ two ``cv2.remap`` calls; the GGX terms that the inverse CDF gives in closed form
 re-evaluated (:func:`fis_specular`).
 
 In a frame (:func:`render_scene`) the sub-pixel passes of a pixel do not draw independent sample
-sets: pass p uses points [pK, (p + 1)K) of the 2-D Sobol (0, 2)-sequence (:func:`pass_sample_set`)
-under one rotation per pixel (:func:`pixel_shifts`), so each pass is a (0, m, 2)-net of K = 2^m
-points and the spp passes together a (0, m + log2 spp, 2)-net of spp·K points — stratified as one
-set, which on the bunny (16 spp × 256) lowered the noise between seeds from 1.45% to 1.13%.
+sets: pass p uses points [pK, (p + 1)K) of the 2-D Sobol (0, 2)-sequence (:func:`pass_sample_set`).
+Unrotated, each such block is a (0, m, 2)-net of K = 2^m points and the spp blocks together a
+(0, m + log2 spp, 2)-net of spp·K points. Each pixel then applies one toroidal shift (Cranley–Patterson
+rotation, :func:`pixel_shifts`) to the whole sequence, the same for all its passes. The shifted points
+are no longer a net (the dyadic intervals do not move with them), but the passes stay complementary
+blocks of one shifted sequence — stratified as one set — and a shift keeps every point's neighbours on
+the torus, so one neighbour table serves every pixel (:func:`point_set_neighbours`). On the bunny
+(16 spp × 256) this lowered the noise between seeds from 1.45% (independent sets per pass) to 1.13%.
 
 ``shadows`` (opt-in, ``fis`` only) — self-shadowing by the mesh, as a direct-lighting path
 tracer has it: each fis sample direction is traced (:class:`probetool.raycast.ShadowRays`,
@@ -72,9 +76,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from probetool import brdf, sh as shmod, sphere
-from probetool.brdf import pixel_shifts, sobol_2d  # noqa: F401  (sampling lives in brdf; re-exported)
-from probetool.camera import SUBPIXEL_SEED
+from probetool import brdf, raycast, sh as shmod, sphere
+from probetool.brdf import pixel_shifts, sobol_2d
+from probetool.camera import SUBPIXEL_SEED, check_spp, pass_offsets
 from probetool.cubemap import Cubemap, CubeAtlas, build_mip_chain
 from probetool.errors import InputError
 from probetool.raycast import GBuffer, ShadowRays, bend_toward_viewer
@@ -352,7 +356,8 @@ def shade(surface: SurfaceSample, view: np.ndarray, probe: ProbeSampler, options
 
     With ``options.shadows`` the ``shadows`` rays (one origin per surface sample) shadow the
     specular samples and point sources (:func:`fis_specular`) and scale E(n) by
-    :func:`shadowed_irradiance_ratio`. ``pixel`` (one id per surface sample) and ``sample_pass``
+    :func:`shadowed_irradiance_ratio`; the point sources' visibility is traced once here
+    (:func:`point_source_visibility`) and serves both. ``pixel`` (one id per surface sample) and ``sample_pass``
     (the sub-pixel pass) make the passes of a pixel strata of one sample sequence (module notes)."""
     if options.specular not in SPECULAR_MODES:
         raise InputError(f"unknown specular mode '{options.specular}' (use {' or '.join(SPECULAR_MODES)})")
@@ -364,6 +369,11 @@ def shade(surface: SurfaceSample, view: np.ndarray, probe: ProbeSampler, options
     else:
         shadows = None
     n = surface.normal
+    point_visibility = None
+    if shadows is not None:
+        _, bright = probe.mirror_chain()
+        if bright is not None:
+            point_visibility = point_source_visibility(n, _point_lights(bright)[0], shadows)
     nv = np.clip(np.einsum("nc,nc->n", n, view), MIN_NDOTV, 1.0)
     r = surface.roughness
     base, metal = surface.base_color, surface.metallic[:, None]
@@ -378,12 +388,13 @@ def shade(surface: SurfaceSample, view: np.ndarray, probe: ProbeSampler, options
         spec = probe.prefiltered(refl, r) * albedo * comp
     else:
         spec = fis_specular(n, view, r, f0, albedo, probe, options.fis_samples, options.seed, shadows=shadows,
-                            pixel=pixel, sample_pass=sample_pass) * comp
+                            pixel=pixel, sample_pass=sample_pass, point_visibility=point_visibility) * comp
     k_d = 1.0 - albedo * comp
     irradiance = probe.exact_irradiance(n) if options.diffuse_source() == "exact" else probe.irradiance(n)
     if shadows is not None:
         irradiance = irradiance * shadowed_irradiance_ratio(n, probe, shadows, options.shadow_diffuse_samples,
-                                                            options.seed, pixel=pixel, sample_pass=sample_pass)
+                                                            options.seed, pixel=pixel, sample_pass=sample_pass,
+                                                            point_visibility=point_visibility)
     diffuse = c_diff * k_d * irradiance / np.pi
     occ = surface.occlusion[:, None]
     diffuse = diffuse * occ
@@ -515,7 +526,7 @@ def parallel_blocks(function: Callable[[slice], None], count: int, block: int, w
 def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.ndarray, albedo: np.ndarray,
                  probe: ProbeSampler, samples: int = 256, seed: int | None = 7, lod_bias: float = FIS_LOD_BIAS,
                  workers: int | None = None, shadows: ShadowRays | None = None, pixel: np.ndarray | None = None,
-                 sample_pass: int = 0) -> np.ndarray:
+                 sample_pass: int = 0, point_visibility: np.ndarray | None = None) -> np.ndarray:
     """∫ L(l) f_spec(v, l) (n·l) dl by filtered importance sampling (module notes): (hits, 3).
 
     Ratio estimator: the directional albedo F0·A + B comes from the LUT (exact, noise-free)
@@ -525,8 +536,9 @@ def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.
     Per pixel the K Hammersley points are Cranley–Patterson rotated (``seed``; None: the same
     set everywhere); the azimuthal shift is applied as a rotation of the tangent frame. With
     ``pixel`` ids (one per row) the points are instead the Sobol block of ``sample_pass``
-    (:func:`pass_sample_set`) under the pixel's own rotation (:func:`pixel_shifts`), so that the
-    sub-pixel passes of a pixel are strata of one (0, 2)-sequence (module notes). With
+    (:func:`pass_sample_set`; unrotated a (0, m, 2)-net for K = 2^m) shifted by the pixel's one toroidal
+    shift (:func:`pixel_shifts`), the same for every pass, so the sub-pixel passes of a pixel are
+    complementary blocks of one shifted (0, 2)-sequence (module notes). With
     q = 1 + (α² − 1)u₁ the GGX inverse CDF gives cos²θ_h = (1 − u₁)/q, sin²θ_h = α²u₁/q and
     D(h) = q²/(πα²) in closed form, so the source lod
     ½·log2(Ω_s/Ω_p) + bias with Ω_s = 1/(K pdf(l)) = 4πα²(v·h)/(K q² cos θ_h) costs one log2
@@ -540,7 +552,9 @@ def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.
     and a fully occluded one is black. The rays are traced before the lookups, and a visible
     sample with an occluded neighbour (:func:`shadow_edge_samples`) reads its tap
     :data:`SHADOW_EDGE_SHARPENING` lod steps sharper, so its footprint does not reach past the
-    occluder's edge (module notes). Point sources get one shadow ray per (hit, source).
+    occluder's edge (module notes). Point sources get one shadow ray per (hit, source): the
+    visibility ``point_visibility`` (hits, B) of :func:`point_source_visibility` when the caller
+    traced it already (:func:`shade` shares it with :func:`shadowed_irradiance_ratio`), else traced here.
     """
     chain, bright = probe.mirror_chain()
     n = np.asarray(n, dtype=np.float64)
@@ -561,7 +575,8 @@ def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.
     parallel_blocks(block, count, max(1, FIS_BLOCK_SAMPLES // k), workers)
     if bright is not None:
         directions, power = _point_lights(bright)
-        out += point_sources_specular(n, view, roughness, f0, directions, power, workers=workers, shadows=shadows)
+        out += point_sources_specular(n, view, roughness, f0, directions, power, workers=workers, shadows=shadows,
+                                      visibility=point_visibility)
     return out
 
 
@@ -641,14 +656,18 @@ def _point_lights(bright) -> tuple[np.ndarray, np.ndarray]:
 
 def point_sources_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.ndarray,
                            directions: np.ndarray, power: np.ndarray, chunk: int = 1024,
-                           workers: int | None = None, shadows: ShadowRays | None = None) -> np.ndarray:
+                           workers: int | None = None, shadows: ShadowRays | None = None,
+                           visibility: np.ndarray | None = None) -> np.ndarray:
     """Σ_i P_i · D(h_i)·V(v, l_i)·F(v·h_i)·(n·l_i)⁺ — the exact GGX response to distant point
     lights of power P_i (radiance × solid angle) in directions l_i: (hits, 3). Blocks of
-    ``chunk`` hits on ``workers`` threads. With ``shadows`` each term with a non-zero weight is
-    multiplied by the visibility of l_i from the hit (one shadow ray)."""
+    ``chunk`` hits on ``workers`` threads. Each term is multiplied by the visibility of l_i from the
+    hit: ``visibility`` (hits, B) as from :func:`point_source_visibility`, or with ``shadows`` traced
+    here by that function (one shadow ray per (hit, source) with n·l_i > 0)."""
     out = np.zeros((len(n), 3))
     power = np.asarray(power, dtype=np.float64)[:, :3]
     directions = np.asarray(directions, dtype=np.float64)
+    if visibility is None and shadows is not None:
+        visibility = point_source_visibility(n, directions, shadows)
 
     def block(sl: slice) -> None:
         nn, vv = n[sl], view[sl]
@@ -661,8 +680,8 @@ def point_sources_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarra
         nh = (nl + np.einsum("nc,nc->n", nn, vv)[:, None]) * inv_len
         vh = (vl + 1.0) * inv_len
         weight = brdf.ggx_d(nh, alpha) * brdf.smith_visibility_height_correlated(nv, nl, alpha) * np.maximum(nl, 0.0)
-        if shadows is not None:
-            weight = weight * _point_visibility(shadows.subset(sl), directions, weight > 0)
+        if visibility is not None:
+            weight = weight * visibility[sl]
         fc = (1.0 - np.clip(vh, 0.0, 1.0)) ** 5
         # F = F0 (1 − Fc) + Fc: Σ_i P_i w_i F_i = F0 ⊙ Σ P_i w_i (1 − Fc_i) + Σ P_i w_i Fc_i.
         out[sl] = f0[sl] * ((weight * (1.0 - fc)) @ power) + (weight * fc) @ power
@@ -671,10 +690,25 @@ def point_sources_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarra
     return out
 
 
-def _point_visibility(shadows: ShadowRays, directions: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Visibility (P, B) of the B point-source directions from P hits, traced where ``mask``."""
-    d = np.broadcast_to(directions[None, :, :], (len(shadows),) + directions.shape)
-    return shadows.visibility(d, mask=mask).astype(np.float64)
+POINT_VISIBILITY_BLOCK = 1 << 18
+"""(hit, source) pairs per Embree call of :func:`point_source_visibility` (bounds its temporaries)."""
+
+
+def point_source_visibility(n: np.ndarray, directions: np.ndarray, shadows: ShadowRays) -> np.ndarray:
+    """Visibility (P, B) float64 of B distant point sources in ``directions`` (B, 3) from the P shadow-ray
+    origins with shading normals ``n`` (P, 3): one ray per (hit, source) with n·l > 0, 0 for the others
+    (no term of :func:`point_sources_specular` or :func:`shadowed_irradiance_ratio` uses them). Traced in
+    blocks of about :data:`POINT_VISIBILITY_BLOCK` pairs."""
+    n = np.asarray(n, dtype=np.float64)
+    directions = np.asarray(directions, dtype=np.float64)
+    out = np.zeros((len(shadows), len(directions)))
+    step = max(1, POINT_VISIBILITY_BLOCK // max(1, len(directions)))
+    for start in range(0, len(shadows), step):
+        sl = slice(start, start + step)
+        part = shadows.subset(sl)
+        d = np.broadcast_to(directions[None, :, :], (len(part),) + directions.shape)
+        out[sl] = part.visibility(d, mask=n[sl] @ directions.T > 0)
+    return out
 
 
 @functools.lru_cache(maxsize=64)
@@ -753,7 +787,7 @@ SHADOW_BLOCK_SAMPLES = 1 << 16
 def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: ShadowRays, samples: int = 64,
                               seed: int | None = 7, lod_bias: float = FIS_LOD_BIAS,
                               workers: int | None = None, pixel: np.ndarray | None = None,
-                              sample_pass: int = 0) -> np.ndarray:
+                              sample_pass: int = 0, point_visibility: np.ndarray | None = None) -> np.ndarray:
     """The shadowed fraction of E(n), per channel: (hits, 3) in [0, 1], 1 where nothing is occluded.
 
     E(n) = ∫ L(l)(n·l)⁺ dl splits into the smooth mirror level of :meth:`ProbeSampler.mirror_chain`
@@ -768,7 +802,9 @@ def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: Shado
     every ray escapes, and in a constant environment it is the cosine-weighted visible fraction.
     Visible samples with an occluded neighbour read their taps :data:`SHADOW_EDGE_SHARPENING` lod
     steps sharper (both sums use the same taps), as in :func:`fis_specular`; ``pixel`` and
-    ``sample_pass`` stratify the passes of a pixel as there.
+    ``sample_pass`` stratify the passes of a pixel as there. V_b is ``point_visibility`` (hits, B)
+    when given (:func:`shade` traces it once for this and :func:`fis_specular`), else
+    :func:`point_source_visibility` traced here.
     """
     chain, bright = probe.mirror_chain()
     n = np.asarray(n, dtype=np.float64)
@@ -779,17 +815,13 @@ def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: Shado
     if bright is not None:
         light_dirs, light_power = _point_lights(bright)
         light_power = light_power[:, :3]
+        if point_visibility is None:
+            point_visibility = point_source_visibility(n, light_dirs, shadows)
     out = np.ones((count, 3))
 
     def block(sl: slice) -> None:
         nn = n[sl]
-        xi = np.mod(u[None] + shifts[sl, None, :], 1.0)
-        radius = np.sqrt(xi[..., 0])
-        phi = 2.0 * np.pi * xi[..., 1]
-        cos_t = np.sqrt(np.maximum(1.0 - xi[..., 0], 0.0))
-        t, b = brdf.tangent_frame(nn)
-        dirs = (t[:, None] * (radius * np.cos(phi))[..., None] + b[:, None] * (radius * np.sin(phi))[..., None]
-                + nn[:, None] * cos_t[..., None])
+        dirs, cos_t = brdf.cosine_directions(np.mod(u[None] + shifts[sl, None, :], 1.0), nn[:, None, :])
         vis = shadows.subset(sl).visibility(dirs)
         lod = 0.5 * np.log2(1.0 / np.maximum(cos_t, 1e-6)) + lod_offset
         lod -= SHADOW_EDGE_SHARPENING * shadow_edge_samples(vis > 0, np.ones(vis.shape, dtype=bool), neighbours)
@@ -800,7 +832,7 @@ def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: Shado
         if bright is not None:
             cos_b = np.maximum(nn @ light_dirs.T, 0.0)
             total = total + cos_b @ light_power
-            seen = seen + (cos_b * _point_visibility(shadows.subset(sl), light_dirs, cos_b > 0)) @ light_power
+            seen = seen + (cos_b * point_visibility[sl]) @ light_power
         out[sl] = np.divide(seen, total, out=np.ones_like(seen), where=total > 0)
 
     parallel_blocks(block, count, max(1, SHADOW_BLOCK_SAMPLES // k), workers)
@@ -875,9 +907,6 @@ def render_scene(scene: Scene, camera, probe: ProbeSampler, settings: RenderSett
     """
     import time
 
-    from probetool import camera as cammod
-    from probetool import raycast
-
     if settings.background not in BACKGROUNDS:
         raise InputError(f"unknown background '{settings.background}' (use env, color:R,G,B or transparent)")
     timings = {"raycast": 0.0, "materials": 0.0, "shading": 0.0, "occlusion": 0.0, "background": 0.0}
@@ -886,7 +915,7 @@ def render_scene(scene: Scene, camera, probe: ProbeSampler, settings: RenderSett
     timings["bvh"] = time.perf_counter() - t0
     h, w = camera.height, camera.width
     origin = camera.position
-    spp = cammod.check_spp(settings.spp)
+    spp = check_spp(settings.spp)
     jj, ii = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     total = np.zeros((h * w, 3))
     coverage = np.zeros(h * w)
@@ -895,7 +924,7 @@ def render_scene(scene: Scene, camera, probe: ProbeSampler, settings: RenderSett
     hits = 0
     for k in range(spp):
         t = time.perf_counter()
-        offset = cammod.pass_offsets(spp, k, w, h, seed=settings.subpixel_seed)
+        offset = pass_offsets(spp, k, w, h, seed=settings.subpixel_seed)
         dirs = camera.ray_directions(jj + offset[..., 0], ii + offset[..., 1]).reshape(-1, 3)
         gb = raycast.trace_gbuffer(caster, origin, dirs)
         timings["raycast"] += time.perf_counter() - t

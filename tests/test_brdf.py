@@ -107,3 +107,20 @@ def test_roughness_level_mapping_round_trips():
     assert brdf.roughness_for_level(0, 1) == 0
     with pytest.raises(ValueError):
         brdf.roughness_for_level(0, 0)
+
+
+def test_cosine_directions_are_unit_cosine_distributed_and_follow_the_normal():
+    # Malley's method: unit directions in n's hemisphere with cos θ = d·n = √(1 − ξ₀); under the pdf
+    # cos θ/π, E[cos θ] = 2/3 and E[cos² θ] = 1/2 (a 64² midpoint grid of ξ: exact to ~1e-4).
+    g = (np.arange(64) + 0.5) / 64
+    xi = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(1, -1, 2)
+    n = np.array([[0.3, -0.5, 0.81]])
+    n /= np.linalg.norm(n)
+    dirs, cos_t = brdf.cosine_directions(xi, n[:, None, :])
+    assert dirs.shape == (1, 64 * 64, 3) and cos_t.shape == (1, 64 * 64)
+    np.testing.assert_allclose(np.linalg.norm(dirs, axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(dirs @ n[0], cos_t, atol=1e-12)
+    np.testing.assert_allclose(cos_t, np.sqrt(1.0 - xi[..., 0]), atol=0)
+    assert cos_t.mean() == pytest.approx(2.0 / 3.0, abs=2e-4) and (cos_t ** 2).mean() == pytest.approx(0.5, abs=2e-4)
+    local, _ = brdf.cosine_directions(np.array([[0.25, 0.125]]), np.array([[0.0, 0.0, 1.0]]))
+    np.testing.assert_allclose(local, [[0.5 * np.cos(np.pi / 4), 0.5 * np.sin(np.pi / 4), np.sqrt(0.75)]], atol=1e-15)

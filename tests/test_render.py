@@ -13,6 +13,7 @@ from probetool import sh as shmod
 from probetool.bundle import DFGTable
 from probetool.cubemap import Cubemap, build_mip_chain, cube_from_function
 from probetool.errors import InputError
+from test_render_fis import is_02_net
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -214,27 +215,21 @@ def test_supersampling_gives_fractional_coverage_on_edges():
     np.testing.assert_allclose(res.radiance[..., 0], a, atol=1e-6)
 
 
-def _is_net(points: np.ndarray) -> bool:
-    """Every elementary interval [a/2^i, (a+1)/2^i) × [b/2^j, (b+1)/2^j) with i + j = m holds one of the 2^m points."""
-    m = int(np.log2(len(points)))
-    for i in range(m + 1):
-        column = np.floor(points[:, 0] * 2 ** i).astype(int)
-        cells = column * 2 ** (m - i) + np.floor(points[:, 1] * 2 ** (m - i)).astype(int)
-        if len(set(cells.tolist())) != len(points):
-            return False
-    return True
+def pixel_offsets(spp, pixel: int = 0, seed: int = camera.SUBPIXEL_SEED) -> np.ndarray:
+    """All ``spp`` sub-pixel offsets (spp, 2) of one pixel (row-major id), in pass order, from camera.pass_offsets."""
+    return np.stack([camera.pass_offsets(spp, k, 1, 1, pixels=[pixel], seed=seed)[0] for k in range(spp)])
 
 
 def test_subpixel_offsets_are_scrambled_nets_in_every_pixel():
     for spp in (2, 4, 16, 64):
-        patterns = [camera.subpixel_offsets(spp, pixel) for pixel in (0, 1, 97, 12345)]
+        patterns = [pixel_offsets(spp, pixel) for pixel in (0, 1, 97, 12345)]
         for off in patterns:
             assert off.shape == (spp, 2) and np.all((off >= 0) & (off < 1))
-            assert _is_net(off)  # in particular each 1/spp slab of x and of y holds one sample
+            assert is_02_net(off)  # in particular each 1/spp slab of x and of y holds one sample
         assert not np.allclose(patterns[0], patterns[1])  # each pixel its own scramble
-    off = camera.subpixel_offsets(16)
+    off = pixel_offsets(16)
     assert len(set(map(tuple, np.floor(off * 4).astype(int)))) == 16  # the 4×4 grid's cells
-    np.testing.assert_array_equal(camera.subpixel_offsets(1), [[0.5, 0.5]])
+    np.testing.assert_array_equal(pixel_offsets(1), [[0.5, 0.5]])
     np.testing.assert_array_equal(camera.pass_offsets(1, 0, 3, 2), np.full((2, 3, 2), 0.5))
 
 
@@ -245,11 +240,11 @@ def test_subpixel_offsets_are_deterministic_and_depend_only_on_the_pixel():
     ids = np.array([0, 8, 34])
     for k in (0, 5, 15):
         np.testing.assert_array_equal(camera.pass_offsets(16, k, 7, 5, pixels=ids), a[k].reshape(-1, 2)[ids])
-    np.testing.assert_array_equal(camera.subpixel_offsets(16, 8), a[:, 1, 1])
-    other = camera.subpixel_offsets(16, 8, seed=camera.SUBPIXEL_SEED + 1)
-    assert _is_net(other) and not np.allclose(other, a[:, 1, 1])
+    np.testing.assert_array_equal(pixel_offsets(16, 8), a[:, 1, 1])
+    other = pixel_offsets(16, 8, seed=camera.SUBPIXEL_SEED + 1)
+    assert is_02_net(other) and not np.allclose(other, a[:, 1, 1])
     # Non-powers of two: the scrambled first points of the sequence, distinct and inside the pixel.
-    six = camera.subpixel_offsets(6, 3)
+    six = pixel_offsets(6, 3)
     assert six.shape == (6, 2) and len(np.unique(six, axis=0)) == 6 and np.all((six >= 0) & (six < 1))
 
 
@@ -273,20 +268,20 @@ def test_pass_order_is_shuffled_per_pixel():
 def test_subpixel_offsets_reject_bad_counts():
     for bad in (0, -3, 2.5):
         with pytest.raises(InputError):
-            camera.subpixel_offsets(bad)
+            camera.pass_offsets(bad, 0, 1, 1)
     with pytest.raises(InputError):
         camera.pass_offsets(4, 4, 2, 2)
 
 
 def test_owen_scramble_keeps_nets_and_reverse_bits_is_an_involution():
     x = np.arange(1 << 12, dtype=np.uint32) * np.uint32(1048573)
-    np.testing.assert_array_equal(camera.reverse_bits32(camera.reverse_bits32(x)), x)
-    assert camera.reverse_bits32(np.uint32(1)) == np.uint32(1 << 31)
-    points = (shading.sobol_2d(np.arange(256)) * 2.0 ** 32).astype(np.uint64).astype(np.uint32)
+    np.testing.assert_array_equal(brdf.reverse_bits32(brdf.reverse_bits32(x)), x)
+    assert brdf.reverse_bits32(np.uint32(1)) == np.uint32(1 << 31)
+    points = (brdf.sobol_2d(np.arange(256)) * 2.0 ** 32).astype(np.uint64).astype(np.uint32)
     for seed in (0, 1, 0xDEADBEEF):
         s = np.full(256, seed, dtype=np.uint32)
         scrambled = np.stack([camera.owen_scramble(points[:, d], s ^ np.uint32(d * 0x9E3779B9)) for d in range(2)], 1)
-        assert _is_net(scrambled.astype(np.float64) / 2.0 ** 32)
+        assert is_02_net(scrambled.astype(np.float64) / 2.0 ** 32)
         assert len(np.unique(scrambled[:, 0])) == 256  # a bijection
 
 
@@ -459,8 +454,8 @@ def test_non_finite_probe_is_refused():
 @settings(max_examples=30, deadline=None)
 @given(st.integers(0, 2 ** 32 - 1), st.integers(0, 2 ** 32 - 1), st.sampled_from([4, 16, 64, 256]))
 def test_owen_scrambled_sobol_is_a_net_for_any_seeds(seed_x, seed_y, count):
-    points = (shading.sobol_2d(np.arange(count)) * 2.0 ** 32).astype(np.uint64).astype(np.uint32)
+    points = (brdf.sobol_2d(np.arange(count)) * 2.0 ** 32).astype(np.uint64).astype(np.uint32)
     seeds = (np.uint32(seed_x), np.uint32(seed_y))
     scrambled = np.stack([camera.owen_scramble(points[:, d], np.full(count, seeds[d], np.uint32)) for d in range(2)], 1)
     u = scrambled.astype(np.float64) / 2.0 ** 32
-    assert np.all((u >= 0) & (u < 1)) and _is_net(u)
+    assert np.all((u >= 0) & (u < 1)) and is_02_net(u)

@@ -414,6 +414,35 @@ def test_sun_behind_the_sphere_is_shadowed_with_one_ray_per_source():
     assert shadowed[1, 0] == pytest.approx(lit[1, 0], rel=1e-6)
 
 
+
+def test_shade_traces_each_point_source_ray_once(monkeypatch):
+    # shade() with shadows: the point sources' visibility is traced once and serves both the specular
+    # (point_sources_specular) and the diffuse ratio, so every (hit, source) ray with n·l > 0 and
+    # l·n_g > 0 reaches Embree exactly once (it was traced twice, once per term). Point-source rays are
+    # recognised by their direction, bit-equal to a split-off source's; the rest are fis and cosine samples.
+    probe, _ = probe_of(sun_sky)
+    _, bright = probe.mirror_chain()
+    sun_dirs = shading._point_lights(bright)[0]
+    position, ng = floor_points(np.linspace(-1.5, 1.5, 10))
+    caster = raycast.RayCaster(floor_and_sphere())
+    rays = []
+    real = raycast.RayCaster.occluded
+    monkeypatch.setattr(raycast.RayCaster, "occluded",
+                        lambda self, o, d, m=None: rays.append(np.array(d)) or real(self, o, d, m))
+    surface = shading.SurfaceSample(base_color=np.full((10, 3), 0.8), metallic=np.zeros(10), roughness=np.full(10, 0.4),
+                                    emissive=np.zeros((10, 3)), occlusion=np.ones(10), normal=ng)
+    view = np.tile([0.0, 0.6, 0.8], (10, 1))
+    options = shading.ShadingOptions(specular="fis", fis_samples=64, shadows=True, shadow_diffuse_samples=64)
+    shading.shade(surface, view, probe, options, shadows=raycast.ShadowRays(caster, position, ng),
+                  pixel=np.arange(10), sample_pass=0)
+    traced = np.concatenate(rays)
+    to_source = (traced[:, None, :] == sun_dirs[None]).all(axis=2).any(axis=1)
+    pairs = int(np.count_nonzero(ng @ sun_dirs.T > 0))  # here n = n_g
+    assert len(sun_dirs) >= 2 and pairs == 10 * len(sun_dirs)  # the sun is above every floor point
+    assert int(to_source.sum()) == pairs
+    assert len(traced) - pairs <= 10 * (64 + 64)  # fis and cosine samples: at most one ray each
+
+
 def test_unoccluded_floor_with_shadows_equals_without():
     # Shading normal = geometric normal and nothing above: every ray escapes, so the specular
     # ratio estimator and the irradiance ratio reproduce the unshadowed values (float32 rounding).
@@ -674,9 +703,11 @@ def test_point_set_neighbours_are_the_nearest_on_the_torus_and_shift_invariant()
 # ----------------------------------------------------------------------------- sub-pixel passes as strata
 
 
-def is_02_net(points, m):
-    """Whether 2^m points form a (0, m, 2)-net in base 2: every elementary interval
-    [a/2^p, (a+1)/2^p) × [b/2^q, (b+1)/2^q) with p + q = m holds exactly one point."""
+def is_02_net(points, m=None):
+    """Whether 2^m points (m = log2 of their count unless given) form a (0, m, 2)-net in base 2: every
+    elementary interval [a/2^p, (a+1)/2^p) × [b/2^q, (b+1)/2^q) with p + q = m holds exactly one point.
+    (Shared with tests/test_render.py.)"""
+    m = int(np.log2(len(points))) if m is None else m
     for p in range(m + 1):
         cells = np.floor(points[:, 0] * 2 ** p).astype(np.int64) * 2 ** (m - p) + np.floor(points[:, 1] * 2 ** (m - p))
         if len(np.unique(cells)) != len(points):
@@ -696,12 +727,12 @@ def test_pass_sample_sets_are_nets_that_together_form_a_bigger_net():
 
 def test_pixel_shifts_depend_only_on_the_pixel_seed_and_stream():
     ids = np.array([5, 17, 123456789, 0])
-    a = shading.pixel_shifts(ids, 7)
-    np.testing.assert_array_equal(shading.pixel_shifts(ids[::-1], 7), a[::-1])  # no dependence on order or company
-    np.testing.assert_array_equal(shading.pixel_shifts(ids[1:2], 7), a[1:2])
+    a = brdf.pixel_shifts(ids, 7)
+    np.testing.assert_array_equal(brdf.pixel_shifts(ids[::-1], 7), a[::-1])  # no dependence on order or company
+    np.testing.assert_array_equal(brdf.pixel_shifts(ids[1:2], 7), a[1:2])
     assert a.shape == (4, 2) and a.min() >= 0.0 and a.max() < 1.0
-    assert not np.any(shading.pixel_shifts(ids, 8) == a) and not np.any(shading.pixel_shifts(ids, 7, 1) == a)
-    many = shading.pixel_shifts(np.arange(20000), 3)
+    assert not np.any(brdf.pixel_shifts(ids, 8) == a) and not np.any(brdf.pixel_shifts(ids, 7, 1) == a)
+    many = brdf.pixel_shifts(np.arange(20000), 3)
     assert abs(many.mean() - 0.5) < 0.01 and abs(np.corrcoef(many.T)[0, 1]) < 0.03  # uniform-looking, uncorrelated
 
 

@@ -65,15 +65,19 @@ def _split_specular(values: tuple[str, ...]) -> tuple[str, str | None]:
 @click.option("--metallic", type=click.FloatRange(0.0, 1.0), default=None, help="Override metallic.")
 @click.option("--roughness", type=click.FloatRange(0.0, 1.0), default=None, help="Override perceptual roughness.")
 @click.option("--spheres", is_flag=True, help="Render the look-dev grid (roughness 0→1; dielectric and metal rows) instead of a mesh.")
-@click.option("--spp", type=click.IntRange(1, 1024), default=1, show_default=True, help="Samples per pixel (anti-aliasing): a per-pixel scrambled Sobol net of positions, box filter.")
+@click.option("--spp", type=click.IntRange(1, 1024), default=1, show_default=True,
+              help="Samples per pixel (anti-aliasing, box filter). 1 is the pixel centre; "
+                   "spp = 2^m places them as a per-pixel Owen-scrambled Sobol (0, m, 2)-net; other counts "
+                   "take the first spp Sobol points, scrambled per pixel (not a net).")
 @click.option("--ao", is_flag=True, help="Ray-traced ambient and specular occlusion from the mesh itself.")
 @click.option("--ao-samples", type=click.IntRange(1, 1024), default=16, show_default=True, help="Occlusion rays per hit (each of AO and SO).")
 @click.option("--shadows", is_flag=True,
               help="With --specular fis: trace every specular sample, cosine samples of the diffuse term and each "
-                   "bright point source against the mesh (self-shadowing; replaces --ao).")
+                   "bright point source against the mesh (self-shadowing; cannot be combined with --ao).")
 @click.option("--shadow-samples", type=click.IntRange(1, 4096), default=64, show_default=True,
               help="Cosine-distributed shadow rays per hit for the diffuse term of --shadows.")
-@click.option("--fis-samples", type=click.IntRange(1, 4096), default=256, show_default=True, help="GGX samples per pixel for --specular fis.")
+@click.option("--fis-samples", type=click.IntRange(1, 4096), default=256, show_default=True,
+              help="GGX samples per sub-pixel pass for --specular fis (a pixel gets --spp times as many).")
 @click.option("--diffuse", "diffuse_mode", type=click.Choice(["auto", "sh", "exact"]), default="auto", show_default=True,
               help="Irradiance for the diffuse term: the bundle's SH (as engines do), or the exact cosine "
                    "convolution of the mirror level (a 32² cube, built once); auto: exact with --specular fis, "
@@ -90,10 +94,12 @@ def command(mesh, output, hdr_output, manifest, specular, sh_path, lut_path, bac
 
     Assets come from a bundle (--probe), one by one (--specular --sh --lut
     [--background-env]), or, inside a chain, from the previous stages
-    (specular, sh, lut artifacts and the environment cube). Diffuse is SH
-    irradiance; specular is the split sum, or with --specular fis per-pixel
-    filtered importance sampling of the true GGX. The post chain is the one of
-    ``probetool tonemap``.
+    (specular, sh, lut artifacts and the environment cube). Specular is the
+    split sum, or with --specular fis per-pixel filtered importance sampling of
+    the true GGX. Diffuse uses the irradiance chosen by --diffuse: from the SH
+    coefficients (the default with split-sum) or the exact cosine convolution
+    of the mirror level (the default with fis); --shadows scales it by the
+    traced visible fraction. The post chain is the one of ``probetool tonemap``.
 
     \b
     Examples:
