@@ -47,7 +47,8 @@ alpha channel on the source is a validity mask: colours average valid samples on
 alpha becomes the valid fraction.
 
 Speed: the work splits into a *plan* that depends only on the geometry (source mapping and
-size, output mapping and size, rotation, spacing) and a cheap pass over the pixels. The
+size, whether a mirror ball's rim band has its own channels, output mapping and size,
+rotation, spacing) and a cheap pass over the pixels. The
 plan maps the texel corners, chooses levels and tap grids, sorts texels into groups of
 equal (level, tap grid) so every group is a contiguous slice, and stores every tap's
 coordinates in its level image (float32); running it is one OpenCV ``remap`` per group
@@ -227,12 +228,14 @@ def read_environment(path: str | Path, mapping: str | None = None, layout: str |
     if mapping == "cube":
         cube = cube_io.image_to_cubemap(image, found_layout)
         return Environment("cube", cubemap=cube, metadata={"path": str(path), "layout": found_layout})
-    return Environment(mapping, image=_our_orientation(image, mapping), metadata={"path": str(path)})
+    return Environment(mapping, image=our_orientation(image, mapping), metadata={"path": str(path)})
 
 
-def _our_orientation(image: HDRImage, mapping: str) -> HDRImage:
-    """A lat-long map tagged with OpenEXR's typed ``envmap = latlong`` is in OpenEXR's orientation
-    (``ImfEnvmap.h``): turned into ours (:func:`probetool.sphere.latlong_from_openexr`)."""
+def our_orientation(image: HDRImage, mapping: str = "latlong") -> HDRImage:
+    """``image`` (a ``mapping`` map) in probetool's orientation. A lat-long map tagged with OpenEXR's
+    typed ``envmap = latlong`` is in OpenEXR's orientation (``ImfEnvmap.h``): turned into ours
+    (:func:`probetool.sphere.latlong_from_openexr`; its metadata then says so, so it is turned
+    once). Any other image is returned as it is. The one place that decides the turn."""
     if mapping != "latlong" or image.metadata.get("envmap_orientation") != "openexr":
         return image
     from probetool.log import info
@@ -257,7 +260,7 @@ def as_environment(env: Environment | HDRImage | Cubemap, mapping: str | None = 
             from probetool import cube_io
 
             return Environment("cube", cubemap=cube_io.image_to_cubemap(env, layout))
-        return Environment(found, image=_our_orientation(env, found))
+        return Environment(found, image=our_orientation(env, found))
     raise TypeError(f"not an environment: {type(env).__name__}")
 
 
@@ -283,6 +286,19 @@ def texel_solid_angles(mapping: str, width: int, height: int | None = None) -> n
 
 def _disc_density(mapping: str):
     return sphere.angular_solid_angle_density if mapping == "angular" else sphere.mirrorball_solid_angle_density
+
+
+def _disc_position(col, row, width: int, height: int):
+    """Disc coordinates (a, b) of the centre of texel (row, col) of a width × height disc map
+    (continuous indices welcome): a = 2(col + ½)/w − 1, b = 1 − 2(row + ½)/h."""
+    return 2.0 * (col + 0.5) / width - 1.0, 1.0 - 2.0 * (row + 0.5) / height
+
+
+def _abs_bounds(lo, hi):
+    """(nearest, farthest) |x| over the intervals between lo and hi (either order): the nearest
+    is 0 where the interval holds 0."""
+    return (np.where(lo * hi <= 0, 0.0, np.minimum(np.abs(lo), np.abs(hi))),
+            np.maximum(np.abs(lo), np.abs(hi)))
 
 
 def disc_rectangle_area(x0, x1, y0, y1) -> np.ndarray:
@@ -320,8 +336,7 @@ def _disc_texel_integral(size: int, kind: str) -> np.ndarray:
     """
     step = 2.0 / size
     edges = np.arange(size + 1) * step - 1.0
-    near = np.where(edges[:-1] * edges[1:] <= 0, 0.0, np.minimum(np.abs(edges[:-1]), np.abs(edges[1:])))
-    far = np.maximum(np.abs(edges[:-1]), np.abs(edges[1:]))
+    near, far = _abs_bounds(edges[:-1], edges[1:])
     rho_min = np.hypot(near[:, None], near[None, :])
     rho_max = np.hypot(far[:, None], far[None, :])
     inside = rho_max <= 1.0
@@ -407,6 +422,8 @@ class _Source:
     """
 
     planes = 1
+    mapping: str | None = None  # lat-long or disc mapping of an image source (None: a cube)
+    rim_channels = False  # the base holds a mirror ball's rim-band channels (see _ImageSource)
     period_x: float | None = None
     base: np.ndarray
     rim: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # disc rim band: (rows, cols, L·m)
@@ -455,7 +472,7 @@ class _ImageSource(_Source):
             # texels keep their tents, the rim band fills the rest of a partition of unity.
             # (Not needed on an angular map: its rim holds almost no solid angle, dω/dA → 0.)
             # Channels: [L·m·inner (C), m·inner, α·L·m (C), α·m, α, inner], combined per tap.
-            inner, alpha_image = _rim_kernel_images(self.w, mapping)
+            inner, alpha_image = _rim_kernel_images(self.w)
             nc = self.ncolour
             lm = colour * mask
             self.base = np.empty((self.h, self.w, 2 * nc + 4), dtype=np.float32)
@@ -503,18 +520,15 @@ class _ImageSource(_Source):
         return _disc_density(self.mapping)(np.hypot(2.0 * px / self.w - 1.0, 1.0 - 2.0 * py / self.h))
 
     def _rim_bounds(self, rows, cols):
-        """Polar bounds (θ_lo, θ_hi, φ_lo, φ_hi) of the tent squares (±1 texel) of disc texels,
-        with the centres (a, b) and the texel side in (a, b) units."""
+        """Polar bounds (θ_lo, θ_hi, φ_lo, φ_hi) of the tent squares (±1 texel) of mirror-ball
+        texels (θ = 2 asin ρ; the rim methods serve only mirror balls, whose rim band has its
+        own kernels), with the centres (a, b) and the texel side in (a, b) units."""
         step = 2.0 / self.w
-        ac = 2.0 * (cols + 0.5) / self.w - 1.0
-        bc = 1.0 - 2.0 * (rows + 0.5) / self.h
-
-        def nearest(lo, hi):
-            return np.where(lo * hi <= 0, 0.0, np.minimum(np.abs(lo), np.abs(hi)))
-
+        ac, bc = _disc_position(cols, rows, self.w, self.h)
         a_lo, a_hi, b_lo, b_hi = ac - step, ac + step, bc - step, bc + step
-        rho_lo = np.minimum(np.hypot(nearest(a_lo, a_hi), nearest(b_lo, b_hi)), 1.0)
-        far_a, far_b = np.maximum(np.abs(a_lo), np.abs(a_hi)), np.maximum(np.abs(b_lo), np.abs(b_hi))
+        near_a, far_a = _abs_bounds(a_lo, a_hi)
+        near_b, far_b = _abs_bounds(b_lo, b_hi)
+        rho_lo = np.minimum(np.hypot(near_a, near_b), 1.0)
         rho_hi = np.minimum(np.hypot(far_a, far_b), 1.0)
         phi_c = np.arctan2(bc, ac)
         dphi = np.stack([np.angle(np.exp(1j * (np.arctan2(b, a) - phi_c)))
@@ -522,8 +536,7 @@ class _ImageSource(_Source):
         around = (a_lo <= 0) & (a_hi >= 0) & (b_lo <= 0) & (b_hi >= 0)  # the square holds the centre
         phi_lo = np.where(around, -np.pi, phi_c + dphi.min(axis=0))
         phi_hi = np.where(around, np.pi, phi_c + dphi.max(axis=0))
-        theta = (lambda rho: 2.0 * np.arcsin(rho)) if self.mapping == "mirrorball" else (lambda rho: np.pi * rho)
-        return theta(rho_lo), theta(rho_hi), phi_lo, phi_hi, ac, bc, step
+        return 2.0 * np.arcsin(rho_lo), 2.0 * np.arcsin(rho_hi), phi_lo, phi_hi, ac, bc, step
 
     def rim_point_counts(self, rows, cols, output: "_Output", r, rim: bool = True) -> np.ndarray:
         """(n, 2) lattice sizes (n_θ, n_φ) that put the rim splat points of each texel about half
@@ -565,7 +578,7 @@ class _ImageSource(_Source):
     def rim_kernel_terms(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(1 − U, S) at disc positions: U = Σ of the tents of the gathered texels, S = Σ α_k·tent_k
         over the rim band (see :func:`_rim_kernel_images`)."""
-        inner, alpha_image = _rim_kernel_images(self.w, self.mapping)
+        inner, alpha_image = _rim_kernel_images(self.w)
         return 1.0 - self._disc_bilinear(inner, a, b), self._disc_bilinear(alpha_image, a, b)
 
     def rim_points(self, rows, cols, n_theta: int, n_phi: int, rim: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -581,7 +594,7 @@ class _ImageSource(_Source):
         fp = (np.arange(n_phi)[None, :] + np.mod(key * 0.7548776662466927, 1.0)) / n_phi
         theta = (t_lo[:, None] + ft * (t_hi - t_lo)[:, None])[:, :, None]
         phi = (p_lo[:, None] + fp * (p_hi - p_lo)[:, None])[:, None, :]
-        rho = np.sin(0.5 * theta) if self.mapping == "mirrorball" else theta / np.pi
+        rho = np.sin(0.5 * theta)
         cos_p, sin_p = np.cos(phi), np.sin(phi)
         ox = (rho * cos_p - ac[:, None, None]) / step
         oy = (rho * sin_p - bc[:, None, None]) / step
@@ -592,7 +605,7 @@ class _ImageSource(_Source):
             # of unity: constants stay constant), shared by the band's tents scaled by α.
             a, b = np.broadcast_arrays(rho * cos_p, rho * sin_p)
             rest, shared = self.rim_kernel_terms(a, b)
-            alpha = _rim_kernel_images(self.w, self.mapping)[1][rows, cols][:, None, None]
+            alpha = _rim_kernel_images(self.w)[1][rows, cols][:, None, None]
             safe = np.where(shared > 0, shared, 1.0)
             weight = np.where(shared > 0, weight * np.maximum(rest, 0.0) * alpha / safe, 0.0)
         shape = (rows.size, n_theta, n_phi)
@@ -629,15 +642,14 @@ class _ImageSource(_Source):
             return self._levels[key]
 
     def geometry(self) -> tuple:
-        """What the tap positions depend on (not the pixels): the mapping and the size."""
-        return ("image", self.mapping, self.w, self.h)
+        """What the tap positions depend on (not the pixels): the mapping, the size and whether
+        the rim band has its own channels (its footprints take denser taps, see :func:`_plan_band`)."""
+        return ("image", self.mapping, self.w, self.h, self.rim_channels)
 
     def level_size(self, lx: int, ly: int) -> tuple[int, int]:
         return max(1, int(round(self.w / 2 ** lx))), max(1, int(round(self.h / 2 ** ly)))
 
     def _build_level(self, lx: int, ly: int) -> tuple[np.ndarray, int, int]:
-        import cv2
-
         w, h = self.level_size(lx, ly)
         img = self._raw_level(lx, ly)
         p = self.PAD
@@ -844,8 +856,9 @@ def _make_source(env: Environment, split_rim: bool = False) -> _Source:
 
 
 @functools.lru_cache(maxsize=8)
-def _rim_kernel_images(size: int, mapping: str) -> tuple[np.ndarray, np.ndarray]:
-    """(gathered-texel indicator, α on the rim band) images of a size² disc map, read-only.
+def _rim_kernel_images(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(gathered-texel indicator, α on the rim band) images of a size² mirror ball, read-only
+    (an angular map keeps renormalised bilinear taps: its rim holds almost no solid angle).
 
     Kernels of the rim band: K_j = (1 − U)·α_j·tent_j / Σ_k α_k·tent_k, with U the sum
     of the tents of the gathered texels. For any α they complete those tents to a partition
@@ -860,13 +873,13 @@ def _rim_kernel_images(size: int, mapping: str) -> tuple[np.ndarray, np.ndarray]
     alpha_image = np.zeros((size, size))
     alpha_image[rows, cols] = 1.0
     if rows.size:
-        source = _ImageSource(mapping, np.zeros((size, size, 1), np.float32), False)
-        omega = texel_solid_angles(mapping, size)[rows, cols]
+        source = _ImageSource("mirrorball", np.zeros((size, size, 1), np.float32), False)
+        omega = texel_solid_angles("mirrorball", size)[rows, cols]
         n_theta, n_phi = 16, 16
         t_lo, t_hi, p_lo, p_hi, ac, bc, step = source._rim_bounds(rows, cols)
         theta = (t_lo[:, None] + (np.arange(n_theta) + 0.5) / n_theta * (t_hi - t_lo)[:, None])[:, :, None]
         phi = (p_lo[:, None] + (np.arange(n_phi) + 0.5) / n_phi * (p_hi - p_lo)[:, None])[:, None, :]
-        rho = np.sin(0.5 * theta) if mapping == "mirrorball" else theta / np.pi
+        rho = np.sin(0.5 * theta)
         a, b = np.broadcast_arrays(rho * np.cos(phi), rho * np.sin(phi))
         tent = (np.maximum(1.0 - np.abs(a - ac[:, None, None]) / step, 0.0)
                 * np.maximum(1.0 - np.abs(b - bc[:, None, None]) / step, 0.0))
@@ -924,7 +937,7 @@ def _disc_rim_band(size: int) -> np.ndarray:
     step = 2.0 / size
     lo = np.arange(size) * step - 1.0 - 0.5 * step  # tent squares: [centre − step, centre + step]
     hi = lo + 2.0 * step
-    far = np.maximum(np.abs(lo), np.abs(hi))
+    far = _abs_bounds(lo, hi)[1]
     band = np.hypot(far[:, None], far[None, :]) > 1.0
     band.setflags(write=False)
     return band
@@ -1042,8 +1055,7 @@ class _Output:
     def outside_disc(self, r0: int, r1: int) -> np.ndarray:
         """Disc maps: which texels of rows [r0, r1) lie wholly outside the unit disc (flat, row-major)."""
         def nearest(edges):  # |coordinate| of each texel's point nearest the centre
-            lo, hi = edges[:-1], edges[1:]
-            return np.where(lo * hi <= 0, 0.0, np.minimum(np.abs(lo), np.abs(hi)))
+            return _abs_bounds(edges[:-1], edges[1:])[0]
 
         a = nearest(2.0 * np.arange(self.width + 1) / self.width - 1.0)
         b = nearest(1.0 - 2.0 * np.arange(r0, r1 + 1) / self.height)
@@ -1186,7 +1198,7 @@ def _finish(acc: np.ndarray, ncolour: int, keep_alpha: bool) -> np.ndarray:
 
 HOT_FACTOR = 16.0
 POLAR_SPLAT_RHO = 0.7  # hot mirror-ball texels this far out are splatted on a polar lattice
-SPLAT_DENSITY = 2.0  # splat points per output texel crossed by half a tent (2: a quarter texel apart)
+SPLAT_DENSITY = 2.0  # tent splat points per source texel ÷ output texels the tent crosses (2: ¼ texel apart)
 HOT_BUDGET = (0.01, 1024, 1 << 16)  # hot texels at most: max(1% of texels, 1024), capped at 65536
 
 
@@ -1243,8 +1255,8 @@ def _extract_hot(source: _Source, output: _Output, r: np.ndarray | None, factor:
     if parts:
         plane, row, col, _ = parts[0]
         kind = np.zeros(plane.size, np.int8)
-        if getattr(source, "rim_channels", False):  # mirror ball: θ-stretched texels on a polar lattice
-            rho = np.hypot(2.0 * (col + 0.5) / source.w - 1.0, 1.0 - 2.0 * (row + 0.5) / source.h)
+        if source.rim_channels:  # mirror ball: θ-stretched texels on a polar lattice
+            rho = np.hypot(*_disc_position(col, row, source.w, source.h))
             kind[rho >= POLAR_SPLAT_RHO] = 1
         parts[0] += (kind,)
     if source.rim is not None and source.rim[0].size and np.isfinite(threshold) and threshold > 0:
@@ -1267,9 +1279,10 @@ def _extract_hot(source: _Source, output: _Output, r: np.ndarray | None, factor:
 
 
 def _tent_point_counts(hot: _Hot, ids: np.ndarray, source: _Source, output: _Output, r) -> np.ndarray:
-    """(n, 2) splat points per source texel along its x and y axes, (m, m) with m ∈ [2, 32] the
-    most output texels crossed by a line through the tent along either axis, so that 2m
-    points over the tent's two texels lie at most about half an output texel apart."""
+    """(n,) splat points m per source texel of the tent's half-width, the same along its x and y
+    axes (the splat stays isotropic): m = ⌈SPLAT_DENSITY × P⌉ clipped to [2, 32], with P the most
+    output texels crossed by a line through the tent (±1 texel) along either axis, so that the
+    2m points across the tent lie about 1/(2·SPLAT_DENSITY) output texel apart (a quarter texel)."""
     f = np.linspace(-1.0, 1.0, 9)
     plane, row, col = hot.plane[ids, None], hot.row[ids, None] + 0.5, hot.col[ids, None] + 0.5
     counts = []
@@ -1277,16 +1290,15 @@ def _tent_point_counts(hot: _Hot, ids: np.ndarray, source: _Source, output: _Out
         d, _ = source.texel_directions(np.broadcast_to(plane, px.shape), px, py)
         d = sphere.normalize(d if r is None else _rotate(d, r.T))
         counts.append(np.clip(np.ceil(SPLAT_DENSITY * output.path_pixels(d)), 2, 32))
-    m = np.maximum(counts[0], counts[1])  # the same along both axes: the splat stays isotropic
-    return np.stack([m, m], axis=1).astype(np.int64)
+    return np.maximum(counts[0], counts[1]).astype(np.int64)  # the same along both axes
 
 
 def _scatter_hot(hot: _Hot, source: _Source, output: _Output, r: np.ndarray | None):
     """(flat texel indices, radiance (n, C)) of the hot excess, splatted with the bilinear (tent) kernel.
 
-    Each hot texel's power Ω·L is spread over its tent footprint (±1 texel) at sub-texel
-    points at most half an output texel apart, with weights tent × dω/dA normalised to
-    one per texel (the adjoint of the bilinear gather, so it looks as gathering would),
+    Each hot texel's power Ω·L is spread over its tent footprint (±1 texel) on a 2m × 2m
+    lattice of points about a quarter of an output texel apart (:func:`_tent_point_counts`),
+    with weights tent × dω/dA normalised to one per texel (the adjoint of the bilinear gather, so it looks as gathering would),
     and each point's power is shared bilinearly by the four output texels around it
     (partition of unity: no binning noise). Every hot texel's power lands in the output.
     Hot texels of a mirror ball's rim band are splatted with their rim kernels on a polar
@@ -1332,11 +1344,10 @@ def _scatter_hot(hot: _Hot, source: _Source, output: _Output, r: np.ndarray | No
 
     square = np.nonzero(hot.kind == 0)[0]
     counts = _tent_point_counts(hot, square, source, output, r)
-    for key in np.unique(counts, axis=0):
-        sel = square[np.all(counts == key, axis=1)]
-        mx, my = int(key[0]), int(key[1])
-        oy, ox = np.meshgrid((np.arange(2 * my) + 0.5) / my - 1.0, (np.arange(2 * mx) + 0.5) / mx - 1.0,
-                             indexing="ij")  # (−1, 1)²: the tent's support
+    for m in np.unique(counts):
+        sel = square[counts == m]
+        offsets = (np.arange(2 * int(m)) + 0.5) / int(m) - 1.0
+        oy, ox = np.meshgrid(offsets, offsets, indexing="ij")  # (−1, 1)²: the tent's support
         ox, oy = ox.ravel(), oy.ravel()
         tent = (1.0 - np.abs(ox)) * (1.0 - np.abs(oy))
         chunk = max(1, (1 << 20) // ox.size)
@@ -1433,6 +1444,11 @@ def _resample_plane(source: _Source, output: _Output, plane: int, r, spacing: fl
     return _run_plan(source, plan)
 
 
+def _rim_distance(source: _Source, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Level-0 texels from the rim of a disc source to points (x, y) in its level-0 coordinates."""
+    return (1.0 - np.hypot(*_disc_position(x, y, source.w, source.h))) * 0.5 * source.w
+
+
 def _plan_band(source: _Source, output: _Output, plane: int, r, spacing: float, max_taps: int,
                rows: tuple[int, int]) -> _BandPlan:
     """The taps of output rows ``rows`` of one plane (see the module docstring)."""
@@ -1480,16 +1496,19 @@ def _plan_band(source: _Source, output: _Output, plane: int, r, spacing: float, 
                       np.fmax(np.hypot(x11 - x01, y11 - y01), np.hypot(x11 - x10, y11 - y10)))
     minor = np.nan_to_num(area / np.maximum(longest, 1e-12))
     lx, ly = source.choose_levels(span_x, span_y, minor, max_taps)
-    if getattr(source, "mapping", None) in DISC_MAPPINGS:
+    disc_source = source.mapping in DISC_MAPPINGS
+    # Disc sources: level-0 texels between the rim and the footprint's corner nearest to it
+    # (it caps the level just below and, on a mirror ball with rim channels, sets the tap spacing).
+    dist = (np.fmin(np.fmin(_rim_distance(source, x00, y00), _rim_distance(source, x01, y01)),
+                    np.fmin(_rim_distance(source, x10, y10), _rim_distance(source, x11, y11)))
+            if disc_source else None)
+    if disc_source:
         # A tap in level l spreads each source texel over ±1.5·2^l texels; where that reaches
         # the rim, part of the spread falls outside the disc, where no taps are, and the
-        # texel loses weight. Keep every tap ≥ 3·2^l texels inside the rim (level 0 at the rim,
-        # whose tents lie inside the disc: the rim band itself is splatted).
-        def rim_distance(x, y):  # level-0 texels from the rim, of a corner in level-0 coordinates
-            return (1.0 - np.hypot(2.0 * (x + 0.5) / source.w - 1.0, 1.0 - 2.0 * (y + 0.5) / source.h)) * 0.5 * source.w
-
-        dist = np.fmin(np.fmin(rim_distance(x00, y00), rim_distance(x01, y01)),
-                       np.fmin(rim_distance(x10, y10), rim_distance(x11, y11)))
+        # texel loses weight. Keep every tap ≥ 3·2^l texels inside the rim (level 0 within 6
+        # texels of it). There a mirror ball's rim band is gathered through its rim-kernel
+        # channels (:meth:`_ImageSource.combine_taps`), only its hot excess being splatted;
+        # without them (conserve off, angular maps) rim taps are renormalised by the coverage.
         cap = np.floor(np.log2(np.maximum(np.nan_to_num(dist, nan=0.0), 1e-3) / 3.0))
         cap = np.clip(cap, 0, None).astype(np.int16)
         lx = np.minimum(lx, cap)
@@ -1502,7 +1521,7 @@ def _plan_band(source: _Source, output: _Output, plane: int, r, spacing: float, 
     # texel whose corners are mapped almost affinely cross at their midpoints.
     twist = np.hypot((x00 + x11 - x01 - x10) * scale_x, (y00 + y11 - y01 - y10) * scale_y) * 0.5
     exact = ~np.isfinite(twist) | (twist > 0.25)
-    if getattr(source, "mapping", None) in DISC_MAPPINGS:
+    if disc_source:
         # Near the rim of a disc source footprints are thin arcs whose chords (the bilinear
         # quad) cut through the neighbouring rings: a bow of the texel's centre off the
         # quad's centre moves weight radially, between directions degrees apart.
@@ -1540,7 +1559,7 @@ def _plan_band(source: _Source, output: _Output, plane: int, r, spacing: float, 
     len_u = np.nan_to_num(len_u, nan=kcap)
     len_v = np.nan_to_num(len_v, nan=kcap)
     tap_spacing = spacing
-    if getattr(source, "rim_channels", False):
+    if source.rim_channels:  # a mirror ball: ``dist`` is set
         # The rim kernels have kinks at every texel edge and centre: taps 4× denser there.
         tap_spacing = np.where(np.nan_to_num(dist, nan=0.0) < 3.0, RIM_TAP_SPACING * spacing, spacing)
     kx = np.where(len_u <= ONE_TAP, 1, np.clip(np.ceil(len_u / tap_spacing - 1e-6), 1, kcap)).astype(np.int32)
@@ -1852,6 +1871,7 @@ def rotation_from_text(text: str | Sequence[float] | None) -> np.ndarray | None:
 
 __all__ = [
     "MAPPINGS", "Environment", "canonical_mapping", "detect_mapping", "read_environment", "as_environment",
+    "our_orientation",
     "texel_solid_angles", "disc_rectangle_area", "integrate", "resample", "to_cubemap", "to_latlong",
     "to_angular", "to_mirrorball", "convert", "sample", "rotation_from_text", "clear_plan_cache",
 ]

@@ -140,7 +140,12 @@ def latlong_to_direction(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def latlong_from_openexr(pixels: np.ndarray) -> np.ndarray:
     """A lat-long map in OpenEXR's orientation (``ImfEnvmap.h``: longitude +π…−π from left to
     right, longitude 0 = +Z at the centre, +X at u = ¼) turned into ours: the same sphere turned
-    180° about +Y, i.e. the columns rolled by half the width (exact, no resampling)."""
+    180° about +Y, i.e. the columns rolled by half the width. The turn is exact (a permutation of
+    the texels, no resampling), but the grids differ: OpenEXR's ``LatLongMap::pixelPosition``
+    spaces its samples over w − 1 and h − 1 (pixel 0 at longitude +π, pixel w − 1 at −π, rows 0
+    and h − 1 on the poles) where ours puts texel centres at (j + ½)/W and (i + ½)/H, so every
+    texel is read up to ½ texel from where OpenEXR's formula puts it (0 at the centre, ½ at the
+    edges and poles)."""
     pixels = np.asarray(pixels)
     return np.roll(pixels, pixels.shape[1] // 2, axis=1)
 
@@ -181,11 +186,18 @@ def _disc_to_direction(a: np.ndarray, b: np.ndarray, theta: np.ndarray, rho: np.
 def _direction_to_disc(d: np.ndarray, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d = normalize(d)
     r_xy = np.hypot(d[..., 0], d[..., 1])
-    scale = np.where(r_xy > 0, rho / np.where(r_xy > 0, r_xy, 1.0), 0.0)
     # Exactly −Z has no azimuth: place it on the rim at a = 1 (any rim point is that direction).
     rim = (r_xy == 0) & (d[..., 2] < 0)
-    a = np.where(rim, 1.0, d[..., 0] * scale)
-    return a, d[..., 1] * scale
+    with np.errstate(over="ignore", invalid="ignore"):
+        scale = np.where(r_xy > 0, rho / np.where(r_xy > 0, r_xy, 1.0), 0.0)
+        a = np.where(rim, 1.0, d[..., 0] * scale)
+        b = d[..., 1] * scale
+    tiny = ~np.isfinite(scale)  # subnormal r_xy: ρ/r_xy overflows, while (x, y)/r_xy stays ≤ 1
+    if np.any(tiny):
+        safe = np.where(tiny, r_xy, 1.0)
+        a = np.where(tiny, rho * (d[..., 0] / safe), a)
+        b = np.where(tiny, rho * (d[..., 1] / safe), b)
+    return a, b
 
 
 def angular_to_direction(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

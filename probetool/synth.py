@@ -858,16 +858,14 @@ def read_environment(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any
     """
     from probetool.image_io import read_image
     from probetool.log import warn
+    from probetool.maps import our_orientation
 
     image = read_image(path, check_finite=False)
     if image.metadata.get("encoding") == "display":
         raise InputError(f"{path}: an {image.bits}-bit display image, not a linear HDR environment (use EXR, HDR or PFM)")
     if abs(image.width - 2 * image.height) > 1:
         raise InputError(f"{path}: a lat-long environment must be 2:1, got {image.width}×{image.height}")
-    pixels = image.rgb()
-    if image.metadata.get("envmap_orientation") == "openexr":
-        pixels = sphere.latlong_from_openexr(pixels)
-    pixels = np.ascontiguousarray(pixels, dtype=np.float32)
+    pixels = np.ascontiguousarray(our_orientation(image, "latlong").rgb(), dtype=np.float32)
     bad = int(np.count_nonzero(~np.isfinite(pixels)))
     if bad:
         raise InputError(f"{path}: {bad} non-finite (NaN/Inf) sample(s) in the environment")

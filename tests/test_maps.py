@@ -69,7 +69,7 @@ def texel_truth(function, mapping, size, k=6):
             out.append(acc / wsum)
         return np.stack(out), np.ones((6, size, size), bool)
     h = size // 2 if mapping == "latlong" else size
-    acc, wsum, count = 0.0, 0.0, 0
+    acc, wsum = 0.0, 0.0
     for oy in sub:
         for ox in sub:
             x = (np.arange(size) + ox)[None, :]
@@ -275,6 +275,19 @@ def test_mirror_ball_source_is_thread_and_cache_invariant():
         one = maps.convert(ball, target, size, threads=1).pixels
         assert np.array_equal(one, maps.convert(ball, target, size, threads=4).pixels)
         assert np.array_equal(one, maps.convert(ball, target, size, threads=1).pixels)
+
+
+@pytest.mark.parametrize("target, size", [("cube", 24), ("latlong", 64)])
+def test_plan_without_rim_channels_is_not_reused_with_them(target, size):
+    """A mirror ball's plan depends on ``conserve`` (its rim band takes denser taps): a plan cached
+    by a conserve=False conversion must not serve a conserve=True one."""
+    ball = maps.as_environment(HDRImage(maps.to_mirrorball(_sunny_latlong(256), 96).pixels,
+                                        metadata={"envmap": "mirrorball"}))
+    maps.clear_plan_cache()
+    alone = maps.resample(ball, target, size, conserve=True, threads=1)
+    maps.clear_plan_cache()
+    maps.resample(ball, target, size, conserve=False, threads=1)
+    assert np.array_equal(maps.resample(ball, target, size, conserve=True, threads=1), alone)
 
 
 def test_narrow_light_behind_the_mirror_ball_keeps_its_power():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from probetool import sphere
@@ -145,6 +145,7 @@ def test_rotation_yaw_convention():
 @settings(max_examples=200, deadline=None)
 @given(st.tuples(*[st.floats(-1e8, 1e8, allow_nan=False) for _ in range(3)]).filter(
     lambda v: np.linalg.norm(v) > 1e-6))
+@example((0.0, 2.225073858507203e-309, -1.0))  # subnormal off-axis part next to −Z (ρ/r_xy overflows)
 def test_mappings_stable_for_any_direction(v):
     d = sphere.normalize(np.array(v, dtype=np.float64))
     for forward, inverse in ((sphere.direction_to_angular, sphere.angular_to_direction),
