@@ -229,24 +229,33 @@ def run(quick: bool, out_dir: Path) -> str:
         return _run(quick, Path(out_dir), Path(scratch))
 
 
+def _data_paths() -> tuple[Path, Path]:
+    """The probe (a CC0 lat-long) and the bunny mesh of the shared test data."""
+    data = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+    return (data / "equirect" / "blender_studiolights" / "courtyard.exr",
+            data / "meshes" / "stanford_bunny" / "bun_zipper.ply")
+
+
+def _accuracy_settings(quick: bool) -> tuple[int, int, int]:
+    """(image size, Mitsuba reference spp, probe cube face size) of the accuracy comparison."""
+    return (48, 64, 32) if quick else (96, 4096, 128)
+
+
 def _run(quick: bool, out_dir: Path, scratch: Path) -> str:
     from probetool import camera as cammod
     from probetool import scene as scenemod
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    data = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-    envmap = data / "equirect" / "blender_studiolights" / "courtyard.exr"
-    bunny = data / "meshes" / "stanford_bunny" / "bun_zipper.ply"
+    envmap, bunny = _data_paths()
     lines = ["## render", ""]
     variant = mitsuba_variant()
     lines += _speed(bunny, envmap, quick)
     if variant is None or not envmap.exists():
         lines += ["", "Mitsuba 3 is not installed (or the probe data is absent): accuracy comparison skipped.", ""]
         return "\n".join(lines)
-    size = 48 if quick else 96
-    ref_spp = 64 if quick else 4096
-    probe, notes, faces = build_probe(envmap, 32 if quick else 128)
+    size, ref_spp, probe_face = _accuracy_settings(quick)
+    probe, notes, faces = build_probe(envmap, probe_face)
     sc = scenemod.uv_sphere_scene(subdivisions=5 if quick else 6)
     centre, radius = sc.bounding_sphere
     cam = cammod.orbit_camera(centre, radius, size, size, fov=30.0, elevation=10.0)
@@ -391,14 +400,13 @@ def run_bunny(quick: bool = False) -> str:
     the shadowed path: ``python -c "from probetool.bench.render import run_bunny; print(run_bunny())"``."""
     import tempfile
 
-    data = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-    envmap = data / "equirect" / "blender_studiolights" / "courtyard.exr"
-    bunny = data / "meshes" / "stanford_bunny" / "bun_zipper.ply"
+    envmap, bunny = _data_paths()
     if mitsuba_variant() is None or not envmap.exists() or not bunny.exists():
         return "Mitsuba 3 or the bunny/probe data is absent: bunny rows skipped."
-    probe, _, _ = build_probe(envmap, 32 if quick else 128)
+    size, ref_spp, probe_face = _accuracy_settings(quick)
+    probe, _, _ = build_probe(envmap, probe_face)
     with tempfile.TemporaryDirectory(prefix="probetool-render-bench-") as scratch:
-        rows = _bunny_rows(bunny, envmap, probe, Path(scratch), 48 if quick else 96, 64 if quick else 4096, quick)
+        rows = _bunny_rows(bunny, envmap, probe, Path(scratch), size, ref_spp, quick)
     return "\n".join(TABLE_HEADER + [_row_line(row) for row in rows] + _bunny_table(rows))
 
 
