@@ -188,16 +188,15 @@ def _direction_to_disc(d: np.ndarray, rho: np.ndarray) -> tuple[np.ndarray, np.n
     r_xy = np.hypot(d[..., 0], d[..., 1])
     # Exactly −Z has no azimuth: place it on the rim at a = 1 (any rim point is that direction).
     rim = (r_xy == 0) & (d[..., 2] < 0)
-    with np.errstate(over="ignore", invalid="ignore"):
-        scale = np.where(r_xy > 0, rho / np.where(r_xy > 0, r_xy, 1.0), 0.0)
-        a = np.where(rim, 1.0, d[..., 0] * scale)
-        b = d[..., 1] * scale
-    tiny = ~np.isfinite(scale)  # subnormal r_xy: ρ/r_xy overflows, while (x, y)/r_xy stays ≤ 1
+    # A subnormal r_xy (next to ±Z) would overflow ρ/r_xy and carries too few digits for the
+    # azimuth (the rim's θ = 2 asin ρ turns an error ε of ρ into √ε): scale (x, y) by 2¹⁰⁰⁰ first.
+    tiny = (r_xy > 0) & (r_xy < np.finfo(np.float64).tiny)
+    x, y = d[..., 0], d[..., 1]
     if np.any(tiny):
-        safe = np.where(tiny, r_xy, 1.0)
-        a = np.where(tiny, rho * (d[..., 0] / safe), a)
-        b = np.where(tiny, rho * (d[..., 1] / safe), b)
-    return a, b
+        x, y = np.where(tiny, np.ldexp(x, 1000), x), np.where(tiny, np.ldexp(y, 1000), y)
+        r_xy = np.where(tiny, np.hypot(x, y), r_xy)
+    scale = np.where(r_xy > 0, rho / np.where(r_xy > 0, r_xy, 1.0), 0.0)
+    return np.where(rim, 1.0, x * scale), y * scale
 
 
 def angular_to_direction(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -146,6 +146,7 @@ def test_rotation_yaw_convention():
 @given(st.tuples(*[st.floats(-1e8, 1e8, allow_nan=False) for _ in range(3)]).filter(
     lambda v: np.linalg.norm(v) > 1e-6))
 @example((0.0, 2.225073858507203e-309, -1.0))  # subnormal off-axis part next to −Z (ρ/r_xy overflows)
+@example((1.1e-308, 1.1e-308, -1.5e7))  # ... and too few digits for the azimuth at the mirror ball's rim
 def test_mappings_stable_for_any_direction(v):
     d = sphere.normalize(np.array(v, dtype=np.float64))
     for forward, inverse in ((sphere.direction_to_angular, sphere.angular_to_direction),
