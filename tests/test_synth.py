@@ -410,6 +410,22 @@ def test_chain_hands_brackets_and_truth_on(tmp_path, run_cli):
 # ----------------------------------------------------------------------------- sample_brackets/
 
 
+def _assert_same_numbers(a, b, path="truth.json", rel=1e-12):
+    """``a`` and ``b`` (decoded JSON) are equal, floats to ``rel`` relative error."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _assert_same_numbers(a[k], b[k], f"{path}.{k}", rel)
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same_numbers(x, y, f"{path}[{i}]", rel)
+    elif isinstance(a, float) or isinstance(b, float):
+        assert abs(a - b) <= rel * max(abs(a), abs(b)), f"{path}: {a!r} != {b!r}"
+    else:
+        assert a == b, f"{path}: {a!r} != {b!r}"
+
+
 def test_sample_brackets_regenerate_byte_identically(tmp_path, monkeypatch, run_cli):
     readme = SAMPLE / "README"
     if not readme.exists():
@@ -427,16 +443,17 @@ def test_sample_brackets_regenerate_byte_identically(tmp_path, monkeypatch, run_
     assert committed == regenerated
     recorded = json.loads((SAMPLE / "truth.json").read_text())["generator"]
     current = json.loads((tmp_path / "regen" / "truth.json").read_text())["generator"]
+    # truth.json: the same numbers to rounding (its ellipse comes from LAPACK, whose last digits
+    # depend on the CPU's vector units), and the generator's versions aside.
+    a, b = (json.loads((d / "truth.json").read_text()) for d in (SAMPLE, tmp_path / "regen"))
+    _assert_same_numbers({**a, "generator": None}, {**b, "generator": None})
+    images = [name for name in committed if not name.endswith(".json")]
     if recorded != current:  # other encoders may write other bytes: then the decoded content must agree
-        for name in committed:
-            if name.endswith(".json"):
-                a, b = (json.loads((d / name).read_text()) for d in (SAMPLE, tmp_path / "regen"))
-                assert {**a, "generator": None} == {**b, "generator": None}
-            else:
-                a, b = (read_image(d / name) for d in (SAMPLE, tmp_path / "regen"))
-                assert np.array_equal(a.pixels, b.pixels), f"{name} differs (made by {recorded}, now {current})"
+        for name in images:
+            a, b = (read_image(d / name) for d in (SAMPLE, tmp_path / "regen"))
+            assert np.array_equal(a.pixels, b.pixels), f"{name} differs (made by {recorded}, now {current})"
         pytest.skip(f"sample made by {recorded}, now {current}: content identical, bytes not compared")
-    for name in committed:
+    for name in images:
         assert (SAMPLE / name).read_bytes() == (tmp_path / "regen" / name).read_bytes(), f"{name} differs"
     total = sum(p.stat().st_size for p in SAMPLE.iterdir())
     assert total < 3_000_000
