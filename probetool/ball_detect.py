@@ -40,7 +40,9 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    ball are dropped because they lie inside a larger plausible circle. A winner with fewer
    than 80 % inliers (part of the rim plus an arc of a reflected ring) is refined again from
    circles 4 % larger, smaller and shifted; a restart replaces it only when it scores
-   clearly higher *and* fits the same ball (:func:`_best_of_restarts`).
+   clearly higher *and* fits the same ball (:func:`_best_of_restarts`). Last, the winner is
+   probed for a well-supported circle enclosing it within 6 % of r, which replaces it: a
+   faint rim just outside a strong reflected ring (:func:`_outer_circle`).
 
 Known limits (measured in ``docs/benchmarks/crop.md``): the edge points come out about
 0.5 % of r small on textured environments even when refinement starts on the exact circle.
@@ -684,6 +686,41 @@ def _best_of_restarts(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection
     return best
 
 
+OUTER_PROBE = 0.03
+"""The winner is probed for a rim enclosing it within this fraction of r (:func:`_outer_circle`); 0: off."""
+
+OUTER_INLIER_SLACK = 0.05
+"""An enclosing circle replaces the winner with an inlier fraction down to this much lower than its."""
+
+
+def _outer_circle(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
+    """``fit``, or a well-supported circle enclosing it within ``OUTER_PROBE``·r.
+
+    A ball has many circular edges inside its silhouette (reflected rings) and none just
+    outside it. Where the outermost pixels reflect something about as bright as the background
+    beside the ball, the rim is a faint edge and a ring a few pixels inside it a strong one,
+    which every stage before this prefers (its contrast scores higher). So the edge search is
+    run once more on the band [r, (1 + 2·OUTER_PROBE)·r] outside the fit, and of two nested
+    circles that both fit most of the rim (inlier fraction at least RESTART_BELOW and within
+    OUTER_INLIER_SLACK of the fit's), the outer one is the ball.
+    """
+    if OUTER_PROBE <= 0:
+        return fit
+    c = fit.circle
+    start = Circle(c.cx, c.cy, c.r * (1.0 + OUTER_PROBE))
+    try:
+        d = refine_circle(pixels, start, search=max(3.0, OUTER_PROBE * c.r), step_model=False, **kwargs)
+    except ProcessingError:
+        return fit
+    o = d.circle
+    nested = np.hypot(o.cx - c.cx, o.cy - c.cy) + c.r <= o.r + 1.0
+    grown = max(1.0, 0.003 * c.r) < o.r - c.r <= 2.0 * OUTER_PROBE * c.r
+    supported = d.inlier_fraction >= max(fit.inlier_fraction - OUTER_INLIER_SLACK, RESTART_BELOW)
+    if nested and grown and supported and d.confidence >= MIN_CONFIDENCE:
+        return d
+    return fit
+
+
 def luminance_region(pixels: np.ndarray, circle: Circle, margin: float = 0.3) -> tuple[np.ndarray, int, int]:
     """Luminance of the part of the frame within (1 + ``margin``)·r + 8 px of ``circle``, and the
     region's top-left corner (x0, y0): the full-resolution stages read only this, converted to
@@ -814,6 +851,11 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
         distinct[0] = _shifted(_best_of_restarts(region[0], _shifted(distinct[0], -x0, -y0), floor=floor,
                                                  log_small=log_small, scale=scale, encoding=encoding,
                                                  origin=(x0, y0)), x0, y0)
+    if distinct:
+        x0, y0 = region[1], region[2]
+        distinct[0] = _shifted(_outer_circle(region[0], _shifted(distinct[0], -x0, -y0), floor=floor,
+                                             log_small=log_small, scale=scale, encoding=encoding,
+                                             origin=(x0, y0)), x0, y0)
     if not distinct or distinct[0].confidence < min_confidence:
         best = f" (best candidate: confidence {distinct[0].confidence:.2f} at {distinct[0].circle.cx:.0f},{distinct[0].circle.cy:.0f} r {distinct[0].circle.r:.0f})" if distinct else ""
         raise ProcessingError(f"no mirror ball found{best}; give its position with --circle CX,CY,R")
@@ -987,6 +1029,25 @@ def _blurred_sqrt(x: np.ndarray) -> np.ndarray:
     return np.where(x < _SQRT_X[-1], np.interp(x, _SQRT_X, _SQRT_G), np.sqrt(np.maximum(x, 0.0)))
 
 
+def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with a·x = b for a batch (…×m×m, …×m) of small symmetric positive-definite systems:
+    Cholesky a = L·Lᵀ unrolled over m, each step vectorised over the batch (3–4× faster than
+    LAPACK's per-matrix calls for m ≤ 4)."""
+    m = a.shape[-1]
+    low = [[None] * m for _ in range(m)]
+    for j in range(m):
+        pivot = a[..., j, j] - sum(low[j][k] * low[j][k] for k in range(j))
+        low[j][j] = np.sqrt(np.maximum(pivot, 1e-300))
+        for i in range(j + 1, m):
+            low[i][j] = (a[..., i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
+    y = [None] * m
+    for i in range(m):  # L·y = b
+        y[i] = (b[..., i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i]
+    x = [None] * m
+    for i in reversed(range(m)):  # Lᵀ·x = y
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
+    return np.stack(x, axis=-1)
+
 
 def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.ndarray, sigma: float,
                       reach: float, window: tuple[float, float] | None = None,
@@ -1068,9 +1129,9 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
         rhs[g] = wys @ basis
         total_y[g] = np.sum(wys * ys, axis=1)
     normal += (1e-9 * np.trace(normal, axis1=2, axis2=3) + 1e-9)[..., None, None] * np.eye(m)
-    c = np.linalg.solve(normal, rhs[..., None])[..., 0]  # G×K×m
+    c = _solve_spd(normal, rhs)  # G×K×m
     sse = np.maximum(total_y - np.sum(c * rhs, axis=2), 0.0)
-    c2 = np.linalg.solve(n2 + 1e-9 * np.eye(2), r2[..., None])[..., 0]
+    c2 = _solve_spd(n2 + 1e-9 * np.eye(2), r2)
     sse_line = np.maximum(total - np.sum(c2 * r2, axis=2), 0.0)  # how much of it does the step explain?
     mean = wmean / np.maximum(wsum, 1e-30)
     spread = np.maximum(total - wsum * mean * mean, 1e-300)

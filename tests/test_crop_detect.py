@@ -372,6 +372,42 @@ def test_restarts_keep_the_ball_and_never_lower_the_confidence(seed, dx, dr):
         assert np.hypot(best.circle.cx - fit.circle.cx, best.circle.cy - fit.circle.cy) <= 0.15 * fit.circle.r
 
 
+def _outer_ring_environment(width_px: float, r: float):
+    """An environment whose reflection fills the outermost ``width_px`` of an orthographic ball of
+    radius r with a grey close to the background's (the directions within acos(1 − 4w/r) of −Z),
+    and the rest with a dark, structured room: the rim is a faint edge, a ring w inside it a strong one."""
+    cap = -1.0 + 4.0 * width_px / r
+
+    def env(d):
+        x, y, z = d[..., 0], d[..., 1], d[..., 2]
+        room = 0.06 * (1.0 + 0.6 * np.sin(5 * x + 1.0) * np.cos(4 * y)) + 1.5 * np.exp(-(1 - y) * 20)
+        return np.where(z < cap, 0.37, room)[..., None] * np.ones(3)
+
+    return env
+
+
+def test_a_strong_ring_just_inside_a_faint_rim_is_not_taken_for_the_ball():
+    """The ball's outer 6 px reflect a grey 20 % darker than the background (log step −0.22),
+    the room inside them is 25× darker. Every stage sees the ring 6 px inside the rim as the
+    better circle (confidence 1.0 against 0.5: its step is far stronger); the outer probe
+    (:func:`_outer_circle`) finds the rim enclosing it. Without the probe the radius is 6.3 px short."""
+    rng = np.random.default_rng(3)
+    w, h, cx, cy, r = 640, 480, 300.4, 250.7, 150.3
+    bg = 0.3 * (0.9 + 0.2 * smooth_noise(h, w, rng))
+    img = render_ortho_ball(w, h, cx, cy, r, env=_outer_ring_environment(6.0, r), background=bg, ss=4).astype(np.float32)
+    d = bd.detect_ball(img)
+    assert np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.25 and abs(d.circle.r - r) < 0.25, d.circle
+    assert bd.MIN_CONFIDENCE <= d.confidence < 0.8  # the faint rim's contrast is reported, not hidden
+
+
+def test_the_outer_probe_keeps_a_ball_with_nothing_round_outside_it():
+    """On the textured scenes the probe finds no well-supported enclosing circle: the fit is kept as is."""
+    for seed in range(3):
+        img, (cx, cy, r) = _scene(seed)
+        fit = bd.refine_circle(img, bd.Circle(cx, cy, r), step_model=False)
+        assert bd._outer_circle(img, fit) is fit
+
+
 @pytest.mark.bench
 def test_24_megapixel_detection_time():
     """A 6000×4000 frame (ball r = 812 px, textured background): detection ≤ 0.5 s of CPU time
