@@ -161,17 +161,6 @@ def test_without_the_bright_split_the_sun_sparkles():
     assert (plain[:, 1] / ref[:, 1]).max() > 1.1
 
 
-def test_face_coordinates_match_sphere_convention():
-    rng = np.random.default_rng(1)
-    d = sphere.normalize(rng.normal(size=(20000, 3)))
-    d = np.concatenate([d, np.eye(3), -np.eye(3), sphere.normalize(np.array([[1, 1, 0], [1, 1, 1], [-1, 0, 1.]]))])
-    face, s, t = pf.SourceChain.face_coordinates(*(d[:, k].astype(np.float32) for k in range(3)))
-    f2, s2, t2 = sphere.direction_to_cube(d.astype(np.float32).astype(np.float64))
-    np.testing.assert_array_equal(face, f2)
-    np.testing.assert_allclose(s, s2, atol=1e-6)
-    np.testing.assert_allclose(t, t2, atol=1e-6)
-
-
 def test_sh_method_for_wide_lobes():
     faces = cubemap.cube_from_function(_sky, 32).faces
     res = pf.prefilter(faces, levels=5, method="sh")

@@ -131,19 +131,6 @@ def unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def test_fis_chain_face_coordinates_follow_the_sphere_table():
-    rng = np.random.default_rng(5)
-    d = rng.normal(size=(20000, 3))
-    axes = np.concatenate([np.eye(3), -np.eye(3)])
-    ties = np.array([[1, 1, 0], [1, 0, 1], [0, 1, 1], [-1, 1, 1], [1, -1, -1], [1, 1, 1], [-1, -1, -1]], float)
-    d = np.concatenate([d, axes, ties, 1e-3 * axes + [0.3, 0.3, 0.3]]).astype(np.float32)
-    face, s, t = shading.FISChain.face_coordinates(d[:, 0], d[:, 1], d[:, 2])
-    ref_face, ref_s, ref_t = sphere.direction_to_cube(d.astype(np.float64))
-    np.testing.assert_array_equal(face.astype(int), ref_face)
-    np.testing.assert_allclose(s, ref_s, atol=1e-6)  # float32 arithmetic
-    np.testing.assert_allclose(t, ref_t, atol=1e-6)
-
-
 def test_fis_chain_trilinear_matches_cubemap_sampling():
     faces = cube_from_function(lambda d: np.stack([d[..., 0] ** 2, 0.5 + d[..., 1], np.abs(d[..., 2])], -1), 16).faces
     chain = shading.FISChain(faces)

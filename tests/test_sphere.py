@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import example, given, settings
@@ -188,12 +190,27 @@ def test_typed_openexr_latlong_is_flagged_on_read(tmp_path):
 
 
 def test_float32_cube_lookup_is_the_same_table():
-    """sphere.direction_to_cube_components (the FIS hot path) agrees with direction_to_cube."""
-    d = np.random.default_rng(3).normal(size=(20000, 3))
-    d = np.concatenate([d, np.eye(3), -np.eye(3), [[1, 1, 0], [0, -1, 1], [1, 1, 1]]])  # axes and ties
-    face, s, t = sphere.direction_to_cube(d)
+    """sphere.direction_to_cube_components (the FIS hot path, both FIS chains' face lookup) agrees with
+    direction_to_cube on the same float32 directions: the same face, ties at cube edges and corners
+    included, (s, t) to float32 rounding; float32 out, elementwise on any shape."""
+    rng = np.random.default_rng(3)
+    axes = np.concatenate([np.eye(3), -np.eye(3)])
+    cube = np.array(list(itertools.product((-1.0, 0.0, 1.0), repeat=3)))
+    cube = cube[np.abs(cube).sum(axis=1) > 0]  # the 6 axes, 12 edge and 8 corner directions
+    d = np.concatenate([rng.normal(size=(20000, 3)), sphere.normalize(rng.normal(size=(20000, 3))),
+                        cube, sphere.normalize(cube), 1e-3 * axes + 0.3])  # last: just off a corner
     f32 = d.astype(np.float32)
+    face, s, t = sphere.direction_to_cube(f32.astype(np.float64))
     face32, s32, t32 = sphere.direction_to_cube_components(f32[:, 0], f32[:, 1], f32[:, 2])
-    assert face32.dtype == np.float32 and np.array_equal(face32.astype(int), face)
+    assert face32.dtype == s32.dtype == t32.dtype == np.float32
+    assert np.array_equal(face32.astype(int), face)
     np.testing.assert_allclose(s32, s, atol=1e-6)
     np.testing.assert_allclose(t32, t, atol=1e-6)
+    grid = f32[:40000].reshape(200, 200, 3)
+    for out, flat in zip(sphere.direction_to_cube_components(grid[..., 0], grid[..., 1], grid[..., 2]),
+                         (face32, s32, t32)):
+        assert out.shape == (200, 200) and np.array_equal(out, flat[:40000].reshape(200, 200))
+    from probetool import prefilter, shading
+
+    assert prefilter.SourceChain.face_coordinates is sphere.direction_to_cube_components
+    assert shading.FISChain.face_coordinates is sphere.direction_to_cube_components

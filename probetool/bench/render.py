@@ -236,9 +236,12 @@ def _data_paths() -> tuple[Path, Path]:
             data / "meshes" / "stanford_bunny" / "bun_zipper.ply")
 
 
-def _accuracy_settings(quick: bool) -> tuple[int, int, int]:
-    """(image size, Mitsuba reference spp, probe cube face size) of the accuracy comparison."""
-    return (48, 64, 32) if quick else (96, 4096, 128)
+def _accuracy_setup(envmap: Path, quick: bool):
+    """(image size, Mitsuba reference spp, our probe, its specular-chain notes) of the accuracy
+    comparison, the same for :func:`run` and :func:`run_bunny`."""
+    size, ref_spp, probe_face = (48, 64, 32) if quick else (96, 4096, 128)
+    probe, notes, _ = build_probe(envmap, probe_face)
+    return size, ref_spp, probe, notes
 
 
 def _run(quick: bool, out_dir: Path, scratch: Path) -> str:
@@ -254,8 +257,7 @@ def _run(quick: bool, out_dir: Path, scratch: Path) -> str:
     if variant is None or not envmap.exists():
         lines += ["", "Mitsuba 3 is not installed (or the probe data is absent): accuracy comparison skipped.", ""]
         return "\n".join(lines)
-    size, ref_spp, probe_face = _accuracy_settings(quick)
-    probe, notes, faces = build_probe(envmap, probe_face)
+    size, ref_spp, probe, notes = _accuracy_setup(envmap, quick)
     sc = scenemod.uv_sphere_scene(subdivisions=5 if quick else 6)
     centre, radius = sc.bounding_sphere
     cam = cammod.orbit_camera(centre, radius, size, size, fov=30.0, elevation=10.0)
@@ -403,8 +405,7 @@ def run_bunny(quick: bool = False) -> str:
     envmap, bunny = _data_paths()
     if mitsuba_variant() is None or not envmap.exists() or not bunny.exists():
         return "Mitsuba 3 or the bunny/probe data is absent: bunny rows skipped."
-    size, ref_spp, probe_face = _accuracy_settings(quick)
-    probe, _, _ = build_probe(envmap, probe_face)
+    size, ref_spp, probe, _ = _accuracy_setup(envmap, quick)
     with tempfile.TemporaryDirectory(prefix="probetool-render-bench-") as scratch:
         rows = _bunny_rows(bunny, envmap, probe, Path(scratch), size, ref_spp, quick)
     return "\n".join(TABLE_HEADER + [_row_line(row) for row in rows] + _bunny_table(rows))
