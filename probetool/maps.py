@@ -538,6 +538,21 @@ class _ImageSource(_Source):
         phi_hi = np.where(around, np.pi, phi_c + dphi.max(axis=0))
         return 2.0 * np.arcsin(rho_lo), 2.0 * np.arcsin(rho_hi), phi_lo, phi_hi, ac, bc, step
 
+    @staticmethod
+    def _rim_lattice(bounds, ft, fp):
+        """Points on lattices even in (θ, φ) over the tent squares of :meth:`_rim_bounds`
+        (``bounds``), at fractions ``ft`` (…, n_θ) and ``fp`` (…, n_φ) of each texel's polar
+        bounds: θ (m, n_θ, 1), φ (m, 1, n_φ), disc positions a = ρ cos φ, b = ρ sin φ with
+        ρ = sin(θ/2), and the texels' tents (1 − |a − a_c|/s)⁺·(1 − |b − b_c|/s)⁺, (m, n_θ, n_φ)."""
+        t_lo, t_hi, p_lo, p_hi, ac, bc, step = bounds
+        theta = (t_lo[:, None] + ft * (t_hi - t_lo)[:, None])[:, :, None]
+        phi = (p_lo[:, None] + fp * (p_hi - p_lo)[:, None])[:, None, :]
+        rho = np.sin(0.5 * theta)
+        a, b = rho * np.cos(phi), rho * np.sin(phi)
+        tent = (np.maximum(1.0 - np.abs(a - ac[:, None, None]) / step, 0.0)
+                * np.maximum(1.0 - np.abs(b - bc[:, None, None]) / step, 0.0))
+        return theta, phi, a, b, tent
+
     def rim_point_counts(self, rows, cols, output: "_Output", r, rim: bool = True) -> np.ndarray:
         """(n, 2) lattice sizes (n_θ, n_φ) that put the rim splat points of each texel about half
         an output texel apart along θ and along φ (the output's own texel lengths along
@@ -559,20 +574,24 @@ class _ImageSource(_Source):
         n_phi = np.clip(np.ceil(2.0 * np.max([output.path_pixels(c) for c in along_phi], axis=0)), 8 if rim else 4, 64)
         return np.exp2(np.ceil(np.log2(np.stack([n_theta, n_phi], axis=1)))).astype(np.int64)
 
-    def _disc_bilinear(self, image: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Bilinear interpolation (float64 weights, zero beyond the map) of a (S, S) texel image
-        at disc positions (a, b): Σ_k tent_k(a, b)·image_k."""
+    def _disc_corners(self, a: np.ndarray, b: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The four texels around disc positions (a, b) and their bilinear weights (float64):
+        [(row, col, weight)] for corners 00, 01, 10, 11; rows and cols may lie outside the map."""
         x = (a + 1.0) * 0.5 * self.w - 0.5
         y = (1.0 - b) * 0.5 * self.h - 0.5
         x0, y0 = np.floor(x), np.floor(y)
         fx, fy = x - x0, y - y0
         x0, y0 = x0.astype(np.intp), y0.astype(np.intp)
+        return [(y0 + dy, x0 + dx, wx * wy)
+                for dy, wy in ((0, 1.0 - fy), (1, fy)) for dx, wx in ((0, 1.0 - fx), (1, fx))]
+
+    def _disc_bilinear(self, image: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Bilinear interpolation (float64 weights, zero beyond the map) of a (S, S) texel image
+        at disc positions (a, b): Σ_k tent_k(a, b)·image_k."""
         padded = np.pad(image, 1)
-        total = np.zeros(np.shape(x))
-        for dy, wy in ((0, 1.0 - fy), (1, fy)):
-            for dx, wx in ((0, 1.0 - fx), (1, fx)):
-                rows = np.clip(y0 + dy + 1, 0, self.h + 1)
-                total = total + wx * wy * padded[rows, np.clip(x0 + dx + 1, 0, self.w + 1)]
+        total = np.zeros(np.shape(a))
+        for rows, cols, weight in self._disc_corners(a, b):
+            total = total + weight * padded[np.clip(rows + 1, 0, self.h + 1), np.clip(cols + 1, 0, self.w + 1)]
         return total
 
     def rim_kernel_terms(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -585,31 +604,24 @@ class _ImageSource(_Source):
         """Splat points of disc texels on an n_θ × n_φ lattice even in (θ, φ) over their tent
         squares: directions (m, n, 3) and weights K_j × sin θ (dω = sin θ dθ dφ), (m, n), with
         K_j the texel's rim kernel (:func:`_rim_kernel_images`; ``rim``) or its tent."""
-        t_lo, t_hi, p_lo, p_hi, ac, bc, step = self._rim_bounds(rows, cols)
         # Each texel's lattice is shifted by its own fraction (a Kronecker sequence of its
         # index), so the lattices of neighbouring texels do not line up into moiré when
         # their points are binned into output texels.
         key = (rows.astype(np.float64) * self.w + cols)[:, None]
         ft = (np.arange(n_theta)[None, :] + np.mod(key * 0.6180339887498949, 1.0)) / n_theta
         fp = (np.arange(n_phi)[None, :] + np.mod(key * 0.7548776662466927, 1.0)) / n_phi
-        theta = (t_lo[:, None] + ft * (t_hi - t_lo)[:, None])[:, :, None]
-        phi = (p_lo[:, None] + fp * (p_hi - p_lo)[:, None])[:, None, :]
-        rho = np.sin(0.5 * theta)
-        cos_p, sin_p = np.cos(phi), np.sin(phi)
-        ox = (rho * cos_p - ac[:, None, None]) / step
-        oy = (rho * sin_p - bc[:, None, None]) / step
+        theta, phi, a, b, tent = self._rim_lattice(self._rim_bounds(rows, cols), ft, fp)
         st = np.sin(theta)
-        weight = np.maximum(1.0 - np.abs(ox), 0.0) * np.maximum(1.0 - np.abs(oy), 0.0) * st
+        weight = tent * st
         if rim:
             # The rim band's kernels fill what the gathered texels' tents leave of 1 (partition
             # of unity: constants stay constant), shared by the band's tents scaled by α.
-            a, b = np.broadcast_arrays(rho * cos_p, rho * sin_p)
             rest, shared = self.rim_kernel_terms(a, b)
             alpha = _rim_kernel_images(self.w)[1][rows, cols][:, None, None]
             safe = np.where(shared > 0, shared, 1.0)
             weight = np.where(shared > 0, weight * np.maximum(rest, 0.0) * alpha / safe, 0.0)
         shape = (rows.size, n_theta, n_phi)
-        d = np.stack([np.broadcast_to(st * cos_p, shape), np.broadcast_to(st * sin_p, shape),
+        d = np.stack([np.broadcast_to(st * np.cos(phi), shape), np.broadcast_to(st * np.sin(phi), shape),
                       np.broadcast_to(np.cos(theta), shape)], axis=-1)
         return d.reshape(rows.size, -1, 3), weight.reshape(rows.size, -1)
 
@@ -699,8 +711,9 @@ class _ImageSource(_Source):
         img, _, _ = self.level(lx, ly)
         if img.shape[2] <= 4:
             return _remap(img, x, y, self.border)
-        # More than four channels (a mirror ball's rim channels): OpenCV remaps at most four
-        # at once, so the level is kept as contiguous four-channel slices, cut once.
+        # More than four channels (a mirror ball's rim channels, or many colour channels):
+        # remap_points would cut the whole level into four-channel copies on every call,
+        # so the level's slices are cut once and kept.
         key = (int(lx), int(ly))
         parts = self._parts.get(key)
         if parts is None:
@@ -876,31 +889,22 @@ def _rim_kernel_images(size: int) -> tuple[np.ndarray, np.ndarray]:
         source = _ImageSource("mirrorball", np.zeros((size, size, 1), np.float32), False)
         omega = texel_solid_angles("mirrorball", size)[rows, cols]
         n_theta, n_phi = 16, 16
-        t_lo, t_hi, p_lo, p_hi, ac, bc, step = source._rim_bounds(rows, cols)
-        theta = (t_lo[:, None] + (np.arange(n_theta) + 0.5) / n_theta * (t_hi - t_lo)[:, None])[:, :, None]
-        phi = (p_lo[:, None] + (np.arange(n_phi) + 0.5) / n_phi * (p_hi - p_lo)[:, None])[:, None, :]
-        rho = np.sin(0.5 * theta)
-        a, b = np.broadcast_arrays(rho * np.cos(phi), rho * np.sin(phi))
-        tent = (np.maximum(1.0 - np.abs(a - ac[:, None, None]) / step, 0.0)
-                * np.maximum(1.0 - np.abs(b - bc[:, None, None]) / step, 0.0))
+        bounds = source._rim_bounds(rows, cols)
+        t_lo, t_hi, p_lo, p_hi = bounds[:4]
+        theta, _, a, b, tent = source._rim_lattice(bounds, (np.arange(n_theta) + 0.5) / n_theta,
+                                                   (np.arange(n_phi) + 0.5) / n_phi)  # cell midpoints
         # solid angle of each lattice cell: sin θ dθ dφ
         cell = np.sin(theta) * ((t_hi - t_lo) / n_theta * (p_hi - p_lo) / n_phi)[:, None, None]
         rest = np.maximum(1.0 - source._disc_bilinear(inner, a, b), 0.0) * tent * cell
         # S at every lattice point = Σ over its four surrounding texels of tent·α: precompute them
-        x = (a + 1.0) * 0.5 * size - 0.5
-        y = (1.0 - b) * 0.5 * size - 0.5
-        x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
-        fx, fy = x - x0, y - y0
         index = np.full(size * size, -1, np.intp)
         index[rows * size + cols] = np.arange(rows.size)
         corners, weights = [], []
-        for dy, wy in ((0, 1.0 - fy), (1, fy)):
-            for dx, wx in ((0, 1.0 - fx), (1, fx)):
-                yi, xi = y0 + dy, x0 + dx
-                ok = (yi >= 0) & (yi < size) & (xi >= 0) & (xi < size)
-                k = np.where(ok, index[np.clip(yi, 0, size - 1) * size + np.clip(xi, 0, size - 1)], -1)
-                corners.append(k)
-                weights.append(np.where(k >= 0, wx * wy, 0.0))
+        for yi, xi, w in source._disc_corners(a, b):
+            ok = (yi >= 0) & (yi < size) & (xi >= 0) & (xi < size)
+            k = np.where(ok, index[np.clip(yi, 0, size - 1) * size + np.clip(xi, 0, size - 1)], -1)
+            corners.append(k)
+            weights.append(np.where(k >= 0, w, 0.0))
         live = rest > 0  # only lattice points that carry weight take part
         owner = np.broadcast_to(np.arange(rows.size)[:, None, None], rest.shape)[live]
         rest = rest[live]
