@@ -77,7 +77,7 @@ from probetool import sphere
 from probetool.cubemap import Cubemap, downsample_faces, pad_faces
 from probetool.errors import InputError
 from probetool.image import HDRImage, default_channel_names
-from probetool.sampling import remap_points
+from probetool.sampling import remap_points, resize_area
 
 MAPPINGS = ("latlong", "angular", "mirrorball", "cube")
 DISC_MAPPINGS = ("angular", "mirrorball")
@@ -677,8 +677,6 @@ class _ImageSource(_Source):
         """Unpadded level (lx, ly): halved from the next finer level when that is exactly twice
         its size (2×2 box averages of box averages are box averages), else area-resized from
         level 0. Called under the level lock."""
-        import cv2
-
         key = (int(lx), int(ly))
         if key == (0, 0):
             return self.base
@@ -690,8 +688,7 @@ class _ImageSource(_Source):
             if min(finer) >= 0 and self.level_size(*finer) in ((2 * w, h), (w, 2 * h)):
                 parent = self._raw_level(*finer)
                 break
-        img = cv2.resize(self.base if parent is None else parent, (w, h), interpolation=cv2.INTER_AREA)
-        img = img[:, :, None] if img.ndim == 2 else img
+        img = resize_area(self.base if parent is None else parent, w, h)
         self._raw[key] = img
         return img
 

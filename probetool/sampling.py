@@ -53,6 +53,24 @@ def remap_points(image: np.ndarray, x: np.ndarray, y: np.ndarray, border: int | 
     return out
 
 
+def resize_area(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Box-filtered (OpenCV ``INTER_AREA``) resize of an (H, W, C) image to (height, width, C),
+    any number of channels: OpenCV takes at most four at a time, except for integer factors."""
+    import cv2
+
+    src = image[:, :, None] if image.ndim == 2 else image
+    chans = src.shape[2]
+    integer = src.shape[1] % width == 0 and src.shape[0] % height == 0
+    if chans <= 4 or integer:
+        out = cv2.resize(src, (width, height), interpolation=cv2.INTER_AREA)
+        return out.reshape(height, width, chans)
+    out = np.empty((height, width, chans), dtype=src.dtype)
+    for c in range(0, chans, 4):
+        part = cv2.resize(np.ascontiguousarray(src[:, :, c:c + 4]), (width, height), interpolation=cv2.INTER_AREA)
+        out[:, :, c:c + 4] = part.reshape(height, width, -1)
+    return out
+
+
 def sample_latlong(pixels: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Bilinear lookup of ``directions`` (…, 3) in a lat-long image (H, W, C): (…, C).
 

@@ -574,6 +574,35 @@ def test_remap_points_is_bilinear_for_any_count_and_channels(channels, count):
     assert np.abs(got - want).max(initial=0.0) < 2e-2  # OpenCV interpolates at 1/32 texel
 
 
+@pytest.mark.parametrize("channels", [1, 3, 5, 9])
+@pytest.mark.parametrize("shape,size", [((257, 257), (48, 48)), ((100, 64), (20, 37)), ((256, 128), (64, 32))])
+def test_resize_area_takes_any_number_of_channels(channels, shape, size):
+    """OpenCV's INTER_AREA refuses more than four channels unless the factor is an integer:
+    ``resize_area`` gives, channel for channel, what a one-channel resize gives."""
+    import cv2
+
+    from probetool.sampling import resize_area
+
+    image = np.random.default_rng(channels).random(shape + (channels,)).astype(np.float32)
+    got = resize_area(image, *size)
+    want = np.stack([cv2.resize(np.ascontiguousarray(image[..., c]), size, interpolation=cv2.INTER_AREA)
+                     for c in range(channels)], axis=-1)
+    assert got.shape == (size[1], size[0], channels)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("channels", [3, 7])
+def test_mirror_ball_to_a_much_smaller_map_by_a_fractional_factor(channels):
+    """A 257² ball (three colour channels and its rim-band channels: more than four) to a 48²
+    angular map area-resizes its levels by 257/48: this crashed inside OpenCV. A constant stays constant."""
+    ball = disc_of(lambda d: np.full(d.shape[:-1] + (channels,), 2.0), "mirrorball", 257)
+    out = maps.convert(ball, "angular", 48, mapping="mirrorball").pixels
+    a, b = sphere.disc_pixel_coordinates(48, 48)
+    inside = np.hypot(a, b) < 1.0 - 2.0 / 48
+    assert out.shape == (48, 48, channels)
+    assert np.abs(out[inside] / 2.0 - 1.0).max() < 1e-4
+
+
 def test_cube_source_projection_matches_the_face_table():
     """The gather's gnomonic projection (index/sign form of the face table) against sphere.direction_to_cube."""
     from probetool.maps import _CubeSource
