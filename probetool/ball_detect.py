@@ -219,14 +219,12 @@ def _log_floor(lum: np.ndarray) -> float:
 
 
 def _as_float(pixels: np.ndarray) -> np.ndarray:
+    """float32 pixels with only the channels :func:`luminance` reads: grey (H, W) or colour
+    (H, W, 3); alpha and any further channels are dropped (OpenCV resizes at most four)."""
     pixels = np.asarray(pixels)
-    if pixels.dtype != np.float32:
-        pixels = pixels.astype(np.float32)
-    if pixels.ndim == 3 and pixels.shape[2] in (2, 4):
-        pixels = pixels[..., :-1]
-    if pixels.ndim == 3 and pixels.shape[2] == 1:
-        pixels = pixels[..., 0]
-    return pixels
+    if pixels.ndim == 3:
+        pixels = pixels[..., :3] if pixels.shape[2] >= 3 else pixels[..., 0]
+    return pixels if pixels.dtype == np.float32 else pixels.astype(np.float32)
 
 
 def work_image(pixels: np.ndarray, work_size: int) -> tuple[np.ndarray, np.ndarray, float, float]:

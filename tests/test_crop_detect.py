@@ -173,6 +173,16 @@ def test_extreme_radiance_and_non_finite_pixels():
     assert np.hypot(c.cx - cx, c.cy - cy) < 0.5
 
 
+def test_extra_channels_are_ignored():
+    """Alpha and any further channels (an EXR with depth, say) do not enter the detection; six
+    channels once crashed OpenCV's resize, which takes at most four."""
+    img, _ = _scene(2, w=1024, h=768)  # larger than the work image: resized by 3/4
+    ref = bd.detect_ball(img).circle
+    for extra in (1, 3):
+        more = np.concatenate([img, np.full(img.shape[:2] + (extra,), 7.0, np.float32)], axis=-1)
+        assert bd.detect_ball(more).circle == ref
+
+
 def test_debug_overlay_shape_and_range():
     img, _ = _scene(2)
     d = bd.detect_ball(img)
