@@ -203,9 +203,9 @@ def sobol_2d(index) -> np.ndarray:
     return np.stack([radical_inverse_base2(i), y.astype(np.float64) / 2.0 ** 32], axis=-1)
 
 
-def pixel_shifts(pixel, seed: int, stream: int = 0) -> np.ndarray:
-    """Cranley–Patterson shifts (P, 2) in [0, 1)² that depend only on (pixel id, seed, stream): the same
-    rotation for every sub-pixel pass of a pixel (SplitMix64 hashing, Steele et al. 2014)."""
+def pixel_hashes(pixel, seed: int, stream: int = 0) -> np.ndarray:
+    """(P, 2) uint64 hashes of (pixel id, seed, stream): SplitMix64's finaliser (Steele et al.
+    2014) of 2·id + j, j = 0, 1, xor a key mixed from (seed, stream)."""
     def mix(z):
         z = z + np.uint64(0x9E3779B97F4A7C15)
         z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -214,10 +214,13 @@ def pixel_shifts(pixel, seed: int, stream: int = 0) -> np.ndarray:
 
     key = mix(np.array([(int(seed) & 0xFFFFFFFF) | ((int(stream) & 0xFFFF) << 32)], dtype=np.uint64))
     ids = np.asarray(pixel, dtype=np.uint64).ravel()
-    first = mix(ids * np.uint64(2) ^ key)
-    second = mix(ids * np.uint64(2) + np.uint64(1) ^ key)
-    bits = np.stack([first, second], axis=-1) >> np.uint64(11)  # 53 bits: exact in float64, < 1
-    return bits.astype(np.float64) * 2.0 ** -53
+    return np.stack([mix(ids * np.uint64(2) ^ key), mix(ids * np.uint64(2) + np.uint64(1) ^ key)], axis=-1)
+
+
+def pixel_shifts(pixel, seed: int, stream: int = 0) -> np.ndarray:
+    """Cranley–Patterson shifts (P, 2) in [0, 1)² that depend only on (pixel id, seed, stream): the same
+    rotation for every sub-pixel pass of a pixel; the top 53 bits of :func:`pixel_hashes` (exact in float64)."""
+    return (pixel_hashes(pixel, seed, stream) >> np.uint64(11)).astype(np.float64) * 2.0 ** -53
 
 
 def sample_ggx_half_vector(u1, u2, alpha) -> np.ndarray:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from probetool.atomic import read_json
-from probetool.brdf import pixel_shifts, reverse_bits32, sobol_2d
+from probetool.brdf import pixel_hashes, reverse_bits32, sobol_2d
 from probetool.errors import InputError
 
 
@@ -122,11 +122,11 @@ def _laine_karras(reversed_bits, seed: np.ndarray) -> np.ndarray:
 
 
 def _pixel_seeds(ids: np.ndarray, seed: int) -> np.ndarray:
-    """(P, 3) uint32 scramble seeds of pixels ``ids``: x, y and the pass shuffle."""
-    to_bits = lambda u: (u * 2.0 ** 32).astype(np.uint64).astype(np.uint32)  # noqa: E731  (exact: u = k·2^−53)
-    out = np.empty((len(ids), 3), dtype=np.uint32)
-    out[:, :2] = to_bits(pixel_shifts(ids, seed, SUBPIXEL_STREAMS[0]))
-    out[:, 2] = to_bits(pixel_shifts(ids, seed, SUBPIXEL_STREAMS[1])[:, 0])
+    """(P, 3) uint32 scramble seeds of pixels ``ids``: x, y and the pass shuffle, the top 32 bits of
+    the hashes of :func:`probetool.brdf.pixel_hashes` on the streams :data:`SUBPIXEL_STREAMS`."""
+    out = np.empty((np.size(ids), 3), dtype=np.uint32)
+    out[:, :2] = pixel_hashes(ids, seed, SUBPIXEL_STREAMS[0]) >> np.uint64(32)
+    out[:, 2] = pixel_hashes(ids, seed, SUBPIXEL_STREAMS[1])[:, 0] >> np.uint64(32)
     return out
 
 
@@ -153,8 +153,8 @@ def pass_offsets(spp: int, sample_pass: int, width: int, height: int, pixels: np
 
     ``spp`` = 1 is the pixel centre. Otherwise each pixel p takes the first ``spp`` points of the 2-D Sobol
     (0, 2)-sequence (:func:`probetool.brdf.sobol_2d`), Owen-scrambled with its own seeds
-    (:func:`owen_scramble`; seeds hashed from (p, ``seed``) by :func:`probetool.brdf.pixel_shifts` on the
-    streams :data:`SUBPIXEL_STREAMS`, so every render is reproducible), and pass k reads point π_p(k), π_p a
+    (:func:`owen_scramble`; seeds hashed from (p, ``seed``) by :func:`probetool.brdf.pixel_hashes`
+    on the streams :data:`SUBPIXEL_STREAMS`, so every render is reproducible), and pass k reads point π_p(k), π_p a
     nested random permutation of the pass order (Burley's index shuffle; for spp = 2^m). For spp = 2^m each
     pixel's offsets are a (0, m, 2)-net — one point in every elementary interval of area 1/spp, in particular
     in each 1/spp slab of x and of y and each cell of a 2^⌈m/2⌉ × 2^⌊m/2⌋ grid — whose scramble differs from

@@ -25,7 +25,7 @@ directional albedo A + B (or 1 with compensation).
 ``fis`` — filtered importance sampling (Křivánek & Colbert 2008, "Real-time shading with
 filtered importance sampling"; Colbert & Křivánek, GPU Gems 3 ch. 20): the true,
 view-dependent GGX integral S = ∫ L(l) f(v, l) (n·l) dl estimated per pixel with K
-Hammersley half-vector samples h ~ D(h)(n·h) (rotated per pixel), l = reflect(−v, h), and
+Sobol half-vector samples h ~ D(h)(n·h) (rotated per pixel, below), l = reflect(−v, h), and
 weights F(v·h)·V·4(n·l)(v·h)/(n·h) (the D of f cancels against the pdf), normalised to the
 LUT's directional albedo (a ratio estimator, see :func:`fis_specular`). Each sample reads
 the chain's mirror level (r = 0, the unfiltered radiance) through its solid-angle-weighted
@@ -357,8 +357,8 @@ def shade(surface: SurfaceSample, view: np.ndarray, probe: ProbeSampler, options
     With ``options.shadows`` the ``shadows`` rays (one origin per surface sample) shadow the
     specular samples and point sources (:func:`fis_specular`) and scale E(n) by
     :func:`shadowed_irradiance_ratio`; the point sources' visibility is traced once here
-    (:func:`point_source_visibility`) and serves both. ``pixel`` (one id per surface sample) and ``sample_pass``
-    (the sub-pixel pass) make the passes of a pixel strata of one sample sequence (module notes)."""
+    (:func:`point_source_visibility`) and serves both. ``pixel`` (one id per surface sample; needed by fis) and
+    ``sample_pass`` (the sub-pixel pass) make the passes of a pixel strata of one sample sequence (module notes)."""
     if options.specular not in SPECULAR_MODES:
         raise InputError(f"unknown specular mode '{options.specular}' (use {' or '.join(SPECULAR_MODES)})")
     if options.shadows:
@@ -368,6 +368,8 @@ def shade(surface: SurfaceSample, view: np.ndarray, probe: ProbeSampler, options
             raise InputError("shadows need the mesh's shadow rays, one origin per surface sample")
     else:
         shadows = None
+    if options.specular == "fis" and pixel is None:
+        raise InputError("fis needs the pixel id of every surface sample (its sample rotation)")
     n = surface.normal
     point_visibility = None
     if shadows is not None:
@@ -525,7 +527,7 @@ def parallel_blocks(function: Callable[[slice], None], count: int, block: int, w
 
 def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.ndarray, albedo: np.ndarray,
                  probe: ProbeSampler, samples: int = 256, seed: int | None = 7, lod_bias: float = FIS_LOD_BIAS,
-                 workers: int | None = None, shadows: ShadowRays | None = None, pixel: np.ndarray | None = None,
+                 workers: int | None = None, shadows: ShadowRays | None = None, *, pixel: np.ndarray,
                  sample_pass: int = 0, point_visibility: np.ndarray | None = None) -> np.ndarray:
     """∫ L(l) f_spec(v, l) (n·l) dl by filtered importance sampling (module notes): (hits, 3).
 
@@ -533,12 +535,11 @@ def fis_specular(n: np.ndarray, view: np.ndarray, roughness: np.ndarray, f0: np.
     and the samples only distribute it, S = albedo · Σ w_i F_i L_i / Σ w_i F_i, which is
     consistent (→ the true integral as K grows) and exact in a furnace at any K.
 
-    Per pixel the K Hammersley points are Cranley–Patterson rotated (``seed``; None: the same
-    set everywhere); the azimuthal shift is applied as a rotation of the tangent frame. With
-    ``pixel`` ids (one per row) the points are instead the Sobol block of ``sample_pass``
-    (:func:`pass_sample_set`; unrotated a (0, m, 2)-net for K = 2^m) shifted by the pixel's one toroidal
-    shift (:func:`pixel_shifts`), the same for every pass, so the sub-pixel passes of a pixel are
-    complementary blocks of one shifted (0, 2)-sequence (module notes). With
+    The K points are the Sobol block of ``sample_pass`` (:func:`pass_sample_set`; unrotated a
+    (0, m, 2)-net for K = 2^m) shifted by the one toroidal shift of the row's ``pixel`` id
+    (:func:`pixel_shifts` of ``seed``; None: no shift), the same for every pass, so the sub-pixel
+    passes of a pixel are complementary blocks of one shifted (0, 2)-sequence (module notes); the
+    azimuthal shift is applied as a rotation of the tangent frame. With
     q = 1 + (α² − 1)u₁ the GGX inverse CDF gives cos²θ_h = (1 − u₁)/q, sin²θ_h = α²u₁/q and
     D(h) = q²/(πα²) in closed form, so the source lod
     ½·log2(Ω_s/Ω_p) + bias with Ω_s = 1/(K pdf(l)) = 4πα²(v·h)/(K q² cos θ_h) costs one log2
@@ -723,14 +724,7 @@ def pass_sample_set(count: int, sample_pass: int = 0) -> np.ndarray:
 
 def _sample_plan(count: int, n: int, seed: int | None, pixel, sample_pass: int, stream: int):
     """(points (K, 2), shifts (n, 2), neighbour table) of one fis/irradiance call: the pass's Sobol block
-    with per-pixel shifts when ``pixel`` ids are given, else the Hammersley set with shifts drawn per row."""
-    if pixel is None:
-        points = brdf.hammersley(count)
-        if seed is None:
-            shifts = np.zeros((n, 2))
-        else:
-            shifts = np.random.default_rng(int(seed) if stream == 0 else (int(seed), stream)).random((n, 2))
-        return points, shifts, lambda: _hammersley_neighbours(count)
+    and the toroidal shifts of the rows' ``pixel`` ids (none when ``seed`` is None)."""
     points = pass_sample_set(count, int(sample_pass))
     shifts = np.zeros((n, 2)) if seed is None else pixel_shifts(pixel, seed, stream)
     return points, shifts, lambda: _pass_neighbours(count, int(sample_pass))
@@ -763,13 +757,6 @@ def point_set_neighbours(points: np.ndarray, count: int = SHADOW_EDGE_NEIGHBOURS
     return out
 
 
-@functools.lru_cache(maxsize=16)
-def _hammersley_neighbours(count: int) -> np.ndarray:
-    table = point_set_neighbours(brdf.hammersley(count))
-    table.setflags(write=False)
-    return table
-
-
 def shadow_edge_samples(visible: np.ndarray, traced: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
     """(P, K) bool: the samples that are visible and have a traced, occluded sample among their
     ``neighbours`` ((K, m) indices into the sample set): their footprint straddles an occluder's edge."""
@@ -786,24 +773,23 @@ SHADOW_BLOCK_SAMPLES = 1 << 16
 
 def shadowed_irradiance_ratio(n: np.ndarray, probe: ProbeSampler, shadows: ShadowRays, samples: int = 64,
                               seed: int | None = 7, lod_bias: float = FIS_LOD_BIAS,
-                              workers: int | None = None, pixel: np.ndarray | None = None,
+                              workers: int | None = None, *, pixel: np.ndarray,
                               sample_pass: int = 0, point_visibility: np.ndarray | None = None) -> np.ndarray:
     """The shadowed fraction of E(n), per channel: (hits, 3) in [0, 1], 1 where nothing is occluded.
 
     E(n) = ∫ L(l)(n·l)⁺ dl splits into the smooth mirror level of :meth:`ProbeSampler.mirror_chain`
     and its bright point sources (P_b, l_b). With K cosine-distributed directions l_k
-    (pdf = cos θ/π, Malley's method on Hammersley points, Cranley–Patterson rotated per hit;
-    each tap pre-filtered at lod = ½·log2(Ω_s/Ω_p) + bias, Ω_s = π/(K cos θ_k), as in
-    :func:`fis_specular`) and visibility V::
+    (pdf = cos θ/π, Malley's method on the points of :func:`fis_specular`: the Sobol block of
+    ``sample_pass`` shifted per ``pixel`` id; each tap pre-filtered at lod = ½·log2(Ω_s/Ω_p) + bias,
+    Ω_s = π/(K cos θ_k), as there) and visibility V::
 
         ratio = (π/K Σ_k V_k L_k + Σ_b V_b P_b (n·l_b)⁺) / (π/K Σ_k L_k + Σ_b P_b (n·l_b)⁺)
 
     a ratio estimator: multiplied into the exact (or SH) irradiance it reproduces it exactly when
     every ray escapes, and in a constant environment it is the cosine-weighted visible fraction.
     Visible samples with an occluded neighbour read their taps :data:`SHADOW_EDGE_SHARPENING` lod
-    steps sharper (both sums use the same taps), as in :func:`fis_specular`; ``pixel`` and
-    ``sample_pass`` stratify the passes of a pixel as there. V_b is ``point_visibility`` (hits, B)
-    when given (:func:`shade` traces it once for this and :func:`fis_specular`), else
+    steps sharper (both sums use the same taps), as in :func:`fis_specular`. V_b is ``point_visibility``
+    (hits, B) when given (:func:`shade` traces it once for this and :func:`fis_specular`), else
     :func:`point_source_visibility` traced here.
     """
     chain, bright = probe.mirror_chain()

@@ -74,13 +74,14 @@ def test_white_metal_in_white_furnace_is_directional_albedo(mode, roughness):
     caster = raycast.RayCaster(sc)
     gb = raycast.trace_gbuffer(caster, cam.position, camera.primary_rays(cam)[1].reshape(-1, 3))
     surf = shading.evaluate_materials(sc, gb)
-    out = shading.shade(surf, gb.view, FURNACE, shading.ShadingOptions(specular=mode))
+    out = shading.shade(surf, gb.view, FURNACE, shading.ShadingOptions(specular=mode), pixel=gb.index)
     nv = np.clip(np.einsum("nc,nc->n", surf.normal, gb.view), 1e-4, 1.0)
     keep = nv > 0.05
     truth = brdf.dfg(nv[keep], np.full(keep.sum(), roughness), samples=4096).sum(axis=-1)
     np.testing.assert_allclose(out.radiance[keep, 0], truth, atol=6e-3)
     # With multiple-scattering compensation the white conductor conserves energy: 1.
-    comp = shading.shade(surf, gb.view, FURNACE, shading.ShadingOptions(specular=mode, multiscatter=True))
+    comp = shading.shade(surf, gb.view, FURNACE, shading.ShadingOptions(specular=mode, multiscatter=True),
+                         pixel=gb.index)
     np.testing.assert_allclose(comp.radiance[keep], 1.0, atol=1e-9)
 
 

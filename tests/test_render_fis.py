@@ -74,7 +74,7 @@ def test_fis_matches_exact_integral_under_a_sun_and_beats_split_sum_at_grazing(r
     nv = np.einsum("nc,nc->n", n, v)
     ab = probe.dfg(nv, r)
     albedo = (f0[None] * ab[:, :1] + ab[:, 1:2])
-    fis = shading.fis_specular(n, v, r, np.tile(f0, (len(n), 1)), albedo, probe, samples=256)
+    fis = shading.fis_specular(n, v, r, np.tile(f0, (len(n), 1)), albedo, probe, samples=256, pixel=np.arange(len(n)))
     refl = 2.0 * nv[:, None] * n - v
     # The split sum with an exact GGX lobe at n = v = r would need the prefilter stage; its
     # dominant error here is the n = v = r assumption itself, shown by the same comparison
@@ -154,7 +154,7 @@ def test_fis_is_exact_in_a_furnace_at_any_sample_count():
     f0 = np.tile([1.0, 0.5, 0.04], (300, 1))
     albedo = np.random.default_rng(0).random((300, 3))
     for k in (1, 7, 64):
-        got = shading.fis_specular(n, v, r, f0, albedo, probe, samples=k)
+        got = shading.fis_specular(n, v, r, f0, albedo, probe, samples=k, pixel=np.arange(300))
         np.testing.assert_allclose(got, 2.5 * albedo, rtol=1e-5)
 
 
@@ -164,9 +164,10 @@ def test_fis_is_deterministic_and_independent_of_the_thread_count():
     r = np.full(3000, 0.4)
     f0 = np.full((3000, 3), 0.9)
     albedo = np.full((3000, 3), 0.8)
-    one = shading.fis_specular(n, v, r, f0, albedo, probe, samples=64, workers=1)
-    two = shading.fis_specular(n, v, r, f0, albedo, probe, samples=64, workers=2)
-    again = shading.fis_specular(n, v, r, f0, albedo, probe, samples=64, workers=2)
+    ids = np.arange(3000)
+    one = shading.fis_specular(n, v, r, f0, albedo, probe, samples=64, workers=1, pixel=ids)
+    two = shading.fis_specular(n, v, r, f0, albedo, probe, samples=64, workers=2, pixel=ids)
+    again = shading.fis_specular(n, v, r, f0, albedo, probe, samples=64, workers=2, pixel=ids)
     np.testing.assert_array_equal(one, two)
     np.testing.assert_array_equal(two, again)
 
@@ -178,7 +179,7 @@ def test_fis_mirror_limit_reads_the_reflection_direction():
     nv = np.einsum("nc,nc->n", n, v)
     refl = 2.0 * nv[:, None] * n - v
     albedo = np.ones((500, 3))
-    got = shading.fis_specular(n, v, np.zeros(500), np.ones((500, 3)), albedo, probe, samples=32)
+    got = shading.fis_specular(n, v, np.zeros(500), np.ones((500, 3)), albedo, probe, samples=32, pixel=np.arange(500))
     chain, _ = probe.mirror_chain()
     np.testing.assert_allclose(got, chain.sample(refl, np.zeros(500)), atol=2e-3)
 
@@ -192,11 +193,11 @@ def test_fis_is_finite_non_negative_and_linear_in_radiance(scale, roughness, n_d
     r = np.full(64, roughness)
     f0 = np.full((64, 3), 0.04)
     albedo = np.full((64, 3), 0.5)
-    base = shading.fis_specular(n, v, r, f0, albedo, probe, samples=samples)
+    base = shading.fis_specular(n, v, r, f0, albedo, probe, samples=samples, pixel=np.arange(64))
     scaled_probe = shading.ProbeSampler(
         Cubemap(levels=[lv * np.float32(scale) for lv in probe.specular.levels], roughness=probe.specular.roughness),
         probe.sh, probe.dfg)
-    scaled = shading.fis_specular(n, v, r, f0, albedo, scaled_probe, samples=samples)
+    scaled = shading.fis_specular(n, v, r, f0, albedo, scaled_probe, samples=samples, pixel=np.arange(64))
     assert np.all(np.isfinite(scaled)) and np.all(scaled >= 0)
     np.testing.assert_allclose(scaled, base * scale, rtol=1e-4, atol=1e-30)
 
@@ -214,15 +215,19 @@ def spots(d):
 @pytest.mark.parametrize("roughness,tolerance", [(0.2, 0.012), (0.4, 0.010)])
 def test_fis_source_lod_matches_the_exact_integral(roughness, tolerance):
     """Each sample's pre-blur level matters where the radiance varies: against the brute-force
-    texel sum, mean error 0.86% (r = 0.2) and 0.74% (r = 0.4); a lod 1.8 levels too coarse
-    gives 2.0% and 1.3%, so the tolerances (1.2%, 1.0%) tell them apart."""
+    texel sum, the mean of 4 sub-pixel passes of 256 samples (strata of one sequence, as a 4-spp
+    render; each pass's lod is that of 256 samples, the passes only average its noise away) is off by
+    0.49% (r = 0.2) and 0.40% (r = 0.4); a lod 1.8 levels too coarse gives 2.1% and 1.2%, so the
+    tolerances (1.2%, 1.0%) tell them apart. One pass alone is off by 1.2% at both roughnesses, mostly
+    noise: at r = 0.4 hardly better than the coarse lod's 1.3%."""
     probe, faces = probe_of(spots, 32)
     n, v = views(60, 0.7, seed=3)
     r = np.full(60, roughness)
     f0 = np.ones((60, 3))
     truth = exact_specular(faces, n, v, roughness, np.ones(3))
     ab = probe.dfg(np.einsum("nc,nc->n", n, v), r)
-    got = shading.fis_specular(n, v, r, f0, ab[:, :1] + ab[:, 1:], probe, 256)
+    got = np.mean([shading.fis_specular(n, v, r, f0, ab[:, :1] + ab[:, 1:], probe, 256, pixel=np.arange(60),
+                                        sample_pass=p) for p in range(4)], axis=0)
     lum = lambda x: x @ np.array([0.2126, 0.7152, 0.0722])  # noqa: E731
     assert np.mean(np.abs(lum(got) - lum(truth)) / lum(truth)) < tolerance
 
@@ -256,7 +261,7 @@ def test_fis_uses_the_exact_irradiance_and_split_sum_the_sh():
     surface = shading.SurfaceSample(base_color=np.full((64, 3), 0.8), metallic=np.zeros(64),
                                     roughness=np.full(64, 0.5), emissive=np.zeros((64, 3)),
                                     occlusion=np.ones(64), normal=n)
-    fis = shading.shade(surface, n, probe, shading.ShadingOptions(specular="fis", fis_samples=16))
+    fis = shading.shade(surface, n, probe, shading.ShadingOptions(specular="fis", fis_samples=16), pixel=np.arange(64))
     split = shading.shade(surface, n, probe, shading.ShadingOptions(specular="split-sum"))
     forced = shading.shade(surface, n, probe, shading.ShadingOptions(specular="split-sum", diffuse="exact"))
     e_exact, e_sh = probe.exact_irradiance(n), probe.irradiance(n)
@@ -332,11 +337,12 @@ def furnace_probe():
 def test_shadowed_irradiance_under_a_sphere_in_a_furnace_is_analytic():
     # Points at x = 0 (on axis: E/π = 1 − sin²β with sin β = R/H) and off axis, where the sphere
     # stays above the horizon (θ + β < 90°). The icosphere's silhouette is within 0.1% of the
-    # sphere's; 1024 rotated Hammersley cosine samples resolve the visible fraction to < 0.01.
+    # sphere's; 1024 rotated Sobol cosine samples resolve the visible fraction to < 0.01.
     xs = np.array([0.0, 0.3, 0.6, 1.0])
     position, ng = floor_points(xs)
     shadows = raycast.ShadowRays(raycast.RayCaster(floor_and_sphere()), position, ng)
-    ratio = shading.shadowed_irradiance_ratio(ng, furnace_probe(), shadows, samples=1024, seed=3)
+    ids = np.arange(len(xs))
+    ratio = shading.shadowed_irradiance_ratio(ng, furnace_probe(), shadows, samples=1024, seed=3, pixel=ids)
     expected = 1.0 - sphere_view_factor(xs)
     assert expected[0] == pytest.approx(1.0 - (SPHERE_R / SPHERE_H) ** 2)
     np.testing.assert_allclose(ratio, np.repeat(expected[:, None], 3, axis=1), atol=0.01)
@@ -346,8 +352,8 @@ def test_shadowed_irradiance_under_a_sphere_in_a_furnace_is_analytic():
                                     occlusion=np.ones(len(xs)), normal=ng)
     view = np.tile([0.0, 1.0, 0.0], (len(xs), 1))
     options = shading.ShadingOptions(specular="fis", shadows=True, shadow_diffuse_samples=1024, seed=3)
-    lit = shading.shade(surface, view, furnace_probe(), shading.ShadingOptions(specular="fis", seed=3))
-    shadowed = shading.shade(surface, view, furnace_probe(), options, shadows=shadows)
+    lit = shading.shade(surface, view, furnace_probe(), shading.ShadingOptions(specular="fis", seed=3), pixel=ids)
+    shadowed = shading.shade(surface, view, furnace_probe(), options, shadows=shadows, pixel=ids)
     np.testing.assert_allclose(shadowed.diffuse, lit.diffuse * expected[:, None], rtol=0.015)
 
 
@@ -364,8 +370,8 @@ def test_mirror_reflection_into_the_sphere_is_black_and_away_from_it_unchanged()
     nv = np.einsum("nc,nc->n", ng, view)
     ab = probe.dfg(nv, r)
     albedo = f0 * ab[:, :1] + ab[:, 1:2]
-    lit = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64)
-    shadowed = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64, shadows=shadows)
+    lit = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64, pixel=np.arange(2))
+    shadowed = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64, shadows=shadows, pixel=np.arange(2))
     assert np.all(lit[0] > 0) and np.all(shadowed[0] < 1e-3 * lit[0])
     np.testing.assert_allclose(shadowed[1], lit[1], rtol=1e-6)
 
@@ -382,7 +388,7 @@ def test_sun_behind_the_sphere_is_shadowed_with_one_ray_per_source():
     assert np.all(sun_dirs @ sun_dir > np.cos(np.radians(15.0)))  # every split-off texel is inside the cone
     position, ng = floor_points([0.0, 5.0])  # below the sphere, and far from it (sun visible)
     shadows = raycast.ShadowRays(raycast.RayCaster(floor_and_sphere()), position, ng)
-    ratio = shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=1024, seed=5)
+    ratio = shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=1024, seed=5, pixel=np.arange(2))
     chain, _ = probe.mirror_chain()
     smooth = float(chain.sample(np.array([[1.0, 0.0, 0.0]]), 0)[0, 0])  # the sky left in the smooth part
     # Below the sphere only the sky outside its cone is seen; the unshadowed E is the exact cosine
@@ -395,8 +401,8 @@ def test_sun_behind_the_sphere_is_shadowed_with_one_ray_per_source():
     view = np.tile([0.0, 1.0, 0.0], (2, 1))
     r, f0 = np.full(2, 0.3), np.ones((2, 3))
     albedo = f0 * probe.dfg(np.ones(2), r)[:, :1] + probe.dfg(np.ones(2), r)[:, 1:2]
-    lit = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64)
-    shadowed = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64, shadows=shadows)
+    lit = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64, pixel=np.arange(2))
+    shadowed = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=64, shadows=shadows, pixel=np.arange(2))
     assert shadowed[0, 0] < 1e-3 * lit[0, 0]
     assert shadowed[1, 0] == pytest.approx(lit[1, 0], rel=1e-6)
 
@@ -444,10 +450,11 @@ def test_unoccluded_floor_with_shadows_equals_without():
     r = rng.uniform(0.05, 1.0, 50)
     f0 = rng.uniform(0.04, 1.0, (50, 3))
     albedo = f0 * probe.dfg(view[:, 1], r)[:, :1] + probe.dfg(view[:, 1], r)[:, 1:2]
-    lit = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=128)
-    shadowed = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=128, shadows=shadows)
+    ids = np.arange(50)
+    lit = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=128, pixel=ids)
+    shadowed = shading.fis_specular(ng, view, r, f0, albedo, probe, samples=128, shadows=shadows, pixel=ids)
     np.testing.assert_allclose(shadowed, lit, rtol=1e-6)
-    ratio = shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=64)
+    ratio = shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=64, pixel=ids)
     np.testing.assert_allclose(ratio, 1.0, rtol=1e-12)
 
 
@@ -480,9 +487,11 @@ def test_shadows_are_deterministic_across_thread_counts():
     view = np.tile([0.3, 0.9, 0.0], (len(xs), 1)) / np.hypot(0.3, 0.9)
     r, f0 = np.full(len(xs), 0.4), np.ones((len(xs), 3))
     albedo = f0 * probe.dfg(view[:, 1], r)[:, :1] + probe.dfg(view[:, 1], r)[:, 1:2]
-    spec = [shading.fis_specular(ng, view, r, f0, albedo, probe, samples=1024, shadows=shadows, workers=w)
+    ids = np.arange(len(xs))
+    spec = [shading.fis_specular(ng, view, r, f0, albedo, probe, samples=1024, shadows=shadows, workers=w, pixel=ids)
             for w in (1, 2, 3)]
-    ratio = [shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=2048, workers=w) for w in (1, 2, 3)]
+    ratio = [shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=2048, workers=w, pixel=ids)
+             for w in (1, 2, 3)]
     for other in spec[1:]:
         np.testing.assert_array_equal(other, spec[0])
     for other in ratio[1:]:
@@ -499,14 +508,17 @@ def test_without_shadows_nothing_changes_and_bad_combinations_are_refused():
     surface = shading.SurfaceSample(base_color=np.full((3, 3), 0.8), metallic=np.zeros(3), roughness=np.full(3, 0.5),
                                     emissive=np.zeros((3, 3)), occlusion=np.ones(3), normal=ng)
     view = np.tile([0.0, 1.0, 0.0], (3, 1))
-    plain = shading.shade(surface, view, probe, shading.ShadingOptions(specular="fis"))
-    ignored = shading.shade(surface, view, probe, shading.ShadingOptions(specular="fis"), shadows=shadows)
+    ids = np.arange(3)
+    plain = shading.shade(surface, view, probe, shading.ShadingOptions(specular="fis"), pixel=ids)
+    ignored = shading.shade(surface, view, probe, shading.ShadingOptions(specular="fis"), shadows=shadows, pixel=ids)
     np.testing.assert_array_equal(ignored.radiance, plain.radiance)  # rays given but shadows off: bit-identical
     assert shading.ShadingOptions().shadows is False
     with pytest.raises(shading.InputError, match="fis"):
         shading.shade(surface, view, probe, shading.ShadingOptions(specular="split-sum", shadows=True), shadows=shadows)
     with pytest.raises(shading.InputError, match="shadow rays"):
-        shading.shade(surface, view, probe, shading.ShadingOptions(specular="fis", shadows=True))
+        shading.shade(surface, view, probe, shading.ShadingOptions(specular="fis", shadows=True), pixel=ids)
+    with pytest.raises(shading.InputError, match="pixel id"):
+        shading.shade(surface, view, probe, shading.ShadingOptions(specular="fis"))
 
 
 def test_cli_refuses_shadows_without_fis(tmp_path):
@@ -553,7 +565,8 @@ def test_cli_render_with_shadows_end_to_end(tmp_path):
 def _scale_case():
     position, ng = floor_points(np.linspace(-1.0, 1.0, 40))
     shadows = raycast.ShadowRays(raycast.RayCaster(floor_and_sphere()), position, ng)
-    return ng, shadows, shading.shadowed_irradiance_ratio(ng, probe_of(sun_sky, size=16)[0], shadows, samples=64)
+    return ng, shadows, shading.shadowed_irradiance_ratio(ng, probe_of(sun_sky, size=16)[0], shadows, samples=64,
+                                                          pixel=np.arange(40))
 
 
 @settings(max_examples=8, deadline=None)
@@ -563,7 +576,7 @@ def test_shadow_ratio_is_scale_free_and_bounded(scale):
     # scale (1e-8…1e8) up to float32 rounding of the chain, finite, in [0, 1].
     ng, shadows, reference = _scale_case()
     probe, _ = probe_of(lambda d: scale * sun_sky(d), size=16)
-    ratio = shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=64)
+    ratio = shading.shadowed_irradiance_ratio(ng, probe, shadows, samples=64, pixel=np.arange(40))
     assert np.all(np.isfinite(ratio)) and ratio.min() >= 0.0 and ratio.max() <= 1.0
     np.testing.assert_allclose(ratio, reference, rtol=1e-5, atol=1e-6)
 
@@ -611,8 +624,8 @@ def visible_texel_sum(faces, weight):
 def test_filtered_specular_taps_do_not_leak_light_from_behind_an_occluder(roughness, view_deg, monkeypatch):
     # The view puts the mirror direction just in front of the wall, so half the lobe is occluded.
     # Truth: Σ L·f·(n·l)·Ω over visible texels. Mean of 512 rotations of 64 samples (its standard
-    # error ≤ 0.3%) within 3% (measured +0.6% and +1.6%); without the shadow-edge rule the taps
-    # leak +8.7% and +17% (asserted > 5%, so this test tells the two apart).
+    # error ≤ 0.3%) within 3% (measured +0.6% and +1.3%); without the shadow-edge rule the taps
+    # leak +8.5% and +17% (asserted > 5%, so this test tells the two apart).
     probe, faces, shadows = wall_case()
     count = len(shadows)
     t = np.radians(view_deg)
@@ -632,7 +645,8 @@ def test_filtered_specular_taps_do_not_leak_light_from_behind_an_occluder(roughn
     albedo = f0 * ab[:, :1] + ab[:, 1:2]
 
     def mean_relative_error():
-        s = shading.fis_specular(n, view, r, f0, albedo, probe, samples=64, seed=5, shadows=shadows)[:, 0]
+        s = shading.fis_specular(n, view, r, f0, albedo, probe, samples=64, seed=5, shadows=shadows,
+                                 pixel=np.arange(count))[:, 0]
         return s.mean() / truth - 1.0
 
     assert abs(mean_relative_error()) < 0.03
@@ -644,8 +658,8 @@ def test_filtered_specular_taps_do_not_leak_light_from_behind_an_occluder(roughn
 def test_filtered_irradiance_taps_do_not_leak_light_from_behind_an_occluder(tilt_deg, monkeypatch):
     # The shadowed fraction of E(n) beside the wall, normal up or tilted 30° toward it: truth
     # Σ_visible L (n·l)⁺ Ω / Σ L (n·l)⁺ Ω (0.054 and 0.018: almost all the light is behind the wall).
-    # Mean of 512 rotations of 64 cosine samples (standard error ≤ 0.4%) within 4% (measured +1.5%,
-    # +1.9%); without the shadow-edge rule +21% and +43% (asserted > 10%).
+    # Mean of 512 rotations of 64 cosine samples (standard error ≤ 0.4%) within 4% (measured +1.7%,
+    # +1.5%); without the shadow-edge rule +21% and +42% (asserted > 10%).
     probe, faces, shadows = wall_case()
     t = np.radians(tilt_deg)
     n1 = np.array([np.sin(t), np.cos(t), 0.0])
@@ -659,7 +673,8 @@ def test_filtered_irradiance_taps_do_not_leak_light_from_behind_an_occluder(tilt
     truth = visible_texel_sum(faces, cosine) / float(np.sum(radiance * cosine(dirs) * omega))
 
     def mean_relative_error():
-        return shading.shadowed_irradiance_ratio(n, probe, shadows, samples=64, seed=5)[:, 0].mean() / truth - 1.0
+        ratio = shading.shadowed_irradiance_ratio(n, probe, shadows, samples=64, seed=5, pixel=np.arange(len(n)))
+        return ratio[:, 0].mean() / truth - 1.0
 
     assert abs(mean_relative_error()) < 0.04
     monkeypatch.setattr(shading, "SHADOW_EDGE_SHARPENING", 0.0)
@@ -728,7 +743,8 @@ def test_sub_pixel_passes_average_as_strata_of_one_sequence(roughness, n_dot_v):
     # 256 pixels that all see the same point (flat n, fixed v) under the spot lamps: 16 passes of 16
     # samples each. As strata of one sequence under the pixel's own rotation the passes' mean has an
     # rms error against the brute-force texel sum of 0.69% / 1.22%; as 16 independently rotated sets
-    # (the previous renderer) 1.87% / 3.35%. Asserted: less than half, and under 1% / 1.6%.
+    # (pass 0's block under a new seed per pass, as the previous renderer drew them) 3.74% / 4.62%.
+    # Asserted: less than half, and under 1% / 1.6%.
     probe, faces = probe_of(spots, size=32)
     count, passes, k = 256, 16, 16
     n1, v1 = np.array([0.0, 1.0, 0.0]), np.array([np.sqrt(1.0 - n_dot_v ** 2), n_dot_v, 0.0])
@@ -739,7 +755,7 @@ def test_sub_pixel_passes_average_as_strata_of_one_sequence(roughness, n_dot_v):
     ids = np.arange(count) * 7 + 3
     strata = np.mean([shading.fis_specular(n, v, r, f0, albedo, probe, k, pixel=ids, sample_pass=p)[:, 0]
                       for p in range(passes)], axis=0)
-    independent = np.mean([shading.fis_specular(n, v, r, f0, albedo, probe, k, seed=7 + 7919 * p)[:, 0]
+    independent = np.mean([shading.fis_specular(n, v, r, f0, albedo, probe, k, seed=7 + 7919 * p, pixel=ids)[:, 0]
                            for p in range(passes)], axis=0)
     rms = lambda x: float(np.sqrt(np.mean((x / truth - 1.0) ** 2)))  # noqa: E731
     assert rms(strata) < 0.5 * rms(independent)
