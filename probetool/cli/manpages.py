@@ -42,8 +42,14 @@ def render_page(command: click.Command, ctx: click.Context, name: str) -> str:
     lines += [".SH DESCRIPTION"]
     for i, para in enumerate(_paragraphs(command.help or "")):
         lines += ([".PP"] if i else []) + [para]
-    records = [p.get_help_record(ctx) for p in command.get_params(ctx) if isinstance(p, click.Option)]
+    # Click keeps a command's help option from the first context that asked for it, so it is
+    # written here from this context's names: the page does not depend on what ran before.
+    help_option = command.get_help_option(ctx)
+    records = [p.get_help_record(ctx) for p in command.get_params(ctx)
+               if isinstance(p, click.Option) and p is not help_option]
     records = [r for r in records if r]
+    if help_option is not None and ctx.help_option_names:
+        records.append((", ".join(ctx.help_option_names), help_option.help or "Show this message and exit."))
     if records:
         lines.append(".SH OPTIONS")
         for opts, help_text in records:
