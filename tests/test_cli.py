@@ -98,6 +98,23 @@ def test_man_pages_are_current():
         assert (man / name).read_text(encoding="utf-8") == text, f"man/{name} is stale: run python -m probetool.cli.manpages man"
 
 
+def test_man_pages_do_not_depend_on_what_ran_before():
+    """Click keeps a command's help option from the first context that asks for it: after a
+    context without the CLI's help names (``-h``) has asked, the pages still name ``-h, --help``."""
+    import click
+
+    from probetool.cli import cli
+    from probetool.cli.manpages import render_all
+
+    before = render_all()
+    root = click.Context(cli, info_name="probetool")
+    for name in cli.list_commands(root):
+        command = cli.get_command(root, name)
+        command.get_help_option(click.Context(command, info_name=name))
+    assert render_all() == before
+    assert all("\\-h, \\-\\-help" in text for text in before.values())
+
+
 def test_save_dir_keeps_the_chain_intermediates(run_cli, tmp_path):
     from probetool import sphere
 
