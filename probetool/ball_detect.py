@@ -41,8 +41,8 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    than 80 % inliers (part of the rim plus an arc of a reflected ring) is refined again from
    circles 4 % larger, smaller and shifted; a restart replaces it only when it scores
    clearly higher *and* fits the same ball (:func:`_best_of_restarts`). Last, the winner is
-   probed for a well-supported circle enclosing it within 6 % of r, which replaces it: a
-   faint rim just outside a strong reflected ring (:func:`_outer_circle`).
+   probed for a well-supported circle enclosing it within about 6 % of r, which replaces it:
+   a faint rim just outside a strong reflected ring (:func:`_outer_circle`).
 
 Known limits (measured in ``docs/benchmarks/crop.md``): the edge points come out about
 0.5 % of r small on textured environments even when refinement starts on the exact circle.
@@ -685,34 +685,36 @@ def _best_of_restarts(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection
 
 
 OUTER_PROBE = 0.03
-"""The winner is probed for a rim enclosing it within this fraction of r (:func:`_outer_circle`); 0: off."""
+"""Width (fraction of r, at least 2 px) of half the band outside the winner searched for a rim
+enclosing it (:func:`_outer_circle`); 0: off."""
 
 OUTER_INLIER_SLACK = 0.05
 """An enclosing circle replaces the winner with an inlier fraction down to this much lower than its."""
 
 
 def _outer_circle(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
-    """``fit``, or a well-supported circle enclosing it within ``OUTER_PROBE``·r.
+    """``fit``, or a well-supported circle enclosing it just outside.
 
     A ball has many circular edges inside its silhouette (reflected rings) and none just
     outside it. Where the outermost pixels reflect something about as bright as the background
     beside the ball, the rim is a faint edge and a ring a few pixels inside it a strong one,
     which every stage before this prefers (its contrast scores higher). So the edge search is
-    run once more on the band [r, (1 + 2·OUTER_PROBE)·r] outside the fit, and of two nested
+    run once more on the band r + [g, g + 2w] outside the fit (g = max(1 px, 0.3 % r), w =
+    max(2 px, ``OUTER_PROBE``·r): the band leaves the fit's own circle out), and of two nested
     circles that both fit most of the rim (inlier fraction at least RESTART_BELOW and within
     OUTER_INLIER_SLACK of the fit's), the outer one is the ball.
     """
     if OUTER_PROBE <= 0:
         return fit
     c = fit.circle
-    start = Circle(c.cx, c.cy, c.r * (1.0 + OUTER_PROBE))
+    gap, width = max(1.0, 0.003 * c.r), max(2.0, OUTER_PROBE * c.r)
     try:
-        d = refine_circle(pixels, start, search=max(3.0, OUTER_PROBE * c.r), step_model=False, **kwargs)
+        d = refine_circle(pixels, Circle(c.cx, c.cy, c.r + gap + width), search=width, step_model=False, **kwargs)
     except ProcessingError:
         return fit
     o = d.circle
     nested = np.hypot(o.cx - c.cx, o.cy - c.cy) + c.r <= o.r + 1.0
-    grown = max(1.0, 0.003 * c.r) < o.r - c.r <= 2.0 * OUTER_PROBE * c.r
+    grown = gap < o.r - c.r <= gap + 2.0 * width
     supported = d.inlier_fraction >= max(fit.inlier_fraction - OUTER_INLIER_SLACK, RESTART_BELOW)
     if nested and grown and supported and d.confidence >= MIN_CONFIDENCE:
         return d

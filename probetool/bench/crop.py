@@ -413,7 +413,9 @@ def run(quick: bool, out_dir: Path) -> str:
               "the textured maps, so the detector keeps the short inner window.", ""]
     lines += [f"24 MP frame (6000×4000, ball r = {big['r']:.0f} px): detection {big['seconds']:.3f} s wall, "
               f"{big['cpu']:.3f} s CPU (median of {big['repeats']}; load average {_load():.1f} on this machine), centre error {big['centre_err']:.3f} px, radius error "
-              f"{big['radius_err_pct']:.3f} %. Target ≤ 0.5 s.", ""]
+              f"{big['radius_err_pct']:.3f} %. Target ≤ 0.5 s. OpenCV HoughCircles (the peer above) on the same frame, "
+              f"same run: {big['peer_seconds']:.2f} s wall, centre error {big['peer_centre_err']:.1f} px (time ratio "
+              f"probetool / peer {big['seconds'] / big['peer_seconds']:.3f}).", ""]
     lines += ["Unwrap error against the true environment (relative RMSE over valid texels of a 256² "
               "mirror-ball map, truth circle given):", "",
               "| capture | model | rel. RMSE per texel | median rel. error | rel. RMSE of 8×8 block means | valid fraction of disc | time (s) |",
@@ -459,7 +461,11 @@ def _timing_24mp(quick: bool) -> dict:
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c0)
     c = det.circle
+    t = time.perf_counter()  # OpenCV's Hough on the same frame, same run: a ratio that survives a slower machine
+    peer = hough_peer(frame, 0.03 * 4000, 0.55 * 4000)
+    peer_seconds = time.perf_counter() - t
     return {"r": ball.radius_px, "seconds": float(np.median(times)), "cpu": float(np.median(cpu)), "repeats": len(times),
+            "peer_seconds": peer_seconds, "peer_centre_err": _errors(peer, 3210.3, 1890.6, ball.radius_px, 0.0)[0],
             "centre_err": float(np.hypot(c.cx - 3210.3, c.cy - 1890.6)),
             "radius_err_pct": 100.0 * abs(c.r - ball.radius_px) / ball.radius_px}
 
