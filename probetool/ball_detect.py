@@ -688,7 +688,7 @@ OUTER_PROBE = 0.03
 """Width (fraction of r, at least 2 px) of half the band outside the winner searched for a rim
 enclosing it (:func:`_outer_circle`); 0: off."""
 
-OUTER_INLIER_SLACK = 0.05
+OUTER_INLIER_SLACK = 0.1
 """An enclosing circle replaces the winner with an inlier fraction down to this much lower than its."""
 
 
