@@ -104,6 +104,12 @@ STRUCTURE_FULL = 0.5
 MIN_RIM_STEP = 0.15
 """Smallest log-luminance step taken for the rim (a 0.65 reflectance alone gives 0.43)."""
 
+LOCAL_STEP = True
+"""Linear (HDR) pixels: the rim's step is measured between its neighbouring edges
+(:func:`_local_steps`), so the outer edge of a thin band reflected at the rim counts. On
+8-bit display frames it made the 95th percentiles worse (benchmark, 2026-12), as
+quantised dark regions add small edges that cut the window short."""
+
 RANSAC_SUPPORT = 0.65
 """A rim hypothesis is kept if it has this fraction of the best hypothesis's support."""
 
@@ -363,7 +369,7 @@ def _profile_samples(pixels: np.ndarray, circle: Circle, half_width: float, n_an
 
 
 def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_angles: int, floor: float,
-                    step: float = 0.5, per_profile: int = 4, polarity: int = 0) -> dict:
+                    step: float = 0.5, per_profile: int = 4, polarity: int = 0, strict_peaks: bool = False) -> dict:
     """Sub-pixel edge candidates on radial profiles through ``circle``'s rim.
 
     On each profile, candidates are the strongest local maxima (up to ``per_profile``, at
@@ -374,10 +380,14 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     steepest point of log(mix) of an anti-aliased step is pulled toward its darker side, the
     linear one is not — by a parabola through the three derivative samples around the peak.
     Profiles that leave the frame are dropped. ``polarity`` +1 (−1) keeps only edges that
-    get brighter (darker) outward; 0 keeps both.
+    get brighter (darker) outward; 0 keeps both. The derivative's first and last two samples
+    are never candidates; ``strict_peaks`` also keeps their neighbours from being one merely
+    because the window ends there (by default a derivative that falls from the window's
+    start has a peak at its third sample).
 
     Returns ``radius`` (K×M, NaN where absent), ``strength`` (K×M, log units per pixel),
-    ``step`` (K×M, log-luminance outside minus inside), ``angles`` (K), and counts.
+    ``step`` (K×M, log-luminance outside minus inside over ±3 px), ``local_step`` (the same
+    between the neighbouring edges, :func:`_local_steps`), ``angles`` (K), and counts.
     """
     import cv2
 
@@ -390,7 +400,7 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     m = per_profile
     if radii.size < 7 or not keep.any():
         empty = np.zeros((0, m))
-        return {"radius": empty, "strength": empty, "step": empty, "angles": np.zeros(0),
+        return {"radius": empty, "strength": empty, "step": empty, "local_step": empty, "angles": np.zeros(0),
                 "in_frame": int(whole.sum()), "total": n_angles, "circle": circle}
     lin = lum[keep].astype(np.float32)
     prof = _safe_log(lin, floor)
@@ -398,9 +408,13 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     prof = cv2.GaussianBlur(prof, (0, 0), sigmaX=sigma, sigmaY=1e-3, borderType=cv2.BORDER_REPLICATE)
     signed = np.gradient(prof, axis=1) / step
     mag = np.abs(signed) if polarity == 0 else np.maximum(polarity * signed, 0.0)
-    mag[:, :2] = mag[:, -2:] = 0.0
     peak = np.zeros_like(mag, dtype=bool)
-    peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] > mag[:, 2:])
+    if strict_peaks:  # against the real neighbours, before the window's ends are zeroed
+        peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] > mag[:, 2:])
+        peak[:, :2] = peak[:, -2:] = False
+    mag[:, :2] = mag[:, -2:] = 0.0
+    if not strict_peaks:
+        peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] > mag[:, 2:])
     peak &= mag >= 0.25 * mag.max(axis=1, keepdims=True)
     ranked = np.where(peak, mag, -1.0)
     order = np.argsort(-ranked, axis=1)[:, :m]  # K×M column indices, strongest first
@@ -429,8 +443,26 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     lo = np.clip(k - span, 0, radii.size - 1)
     hi = np.clip(k + span, 0, radii.size - 1)
     step_height = prof[rows, hi] - prof[rows, lo]
-    return {"radius": np.where(present, r_edge, np.nan), "strength": strength, "step": step_height,
+    local = _local_steps(prof, peak, order, span)
+    return {"radius": np.where(present, r_edge, np.nan), "strength": strength, "step": step_height, "local_step": local,
             "angles": angles[keep], "in_frame": int(whole.sum()), "total": n_angles, "circle": circle}
+
+
+def _local_steps(prof: np.ndarray, peak: np.ndarray, order: np.ndarray, span: int) -> np.ndarray:
+    """Log step across each candidate (K×M columns ``order`` of profiles ``prof``), measured
+    from halfway to the previous edge (``peak``) to halfway to the next, at most ``span``
+    samples each side: the two edges of a ring a few pixels wide (a thin bright band
+    reflected at the rim) each get their own step instead of cancelling in a fixed window."""
+    k, s = prof.shape
+    cols = np.arange(s)
+    last = np.maximum.accumulate(np.where(peak, cols, -s), axis=1)  # last edge at or before
+    first = np.minimum.accumulate(np.where(peak, cols, 2 * s)[:, ::-1], axis=1)[:, ::-1]  # first at or after
+    rows = np.arange(k)[:, None]
+    before = np.concatenate([np.full((k, 1), -s), last[:, :-1]], axis=1)[rows, order]
+    after = np.concatenate([first[:, 1:], np.full((k, 1), 2 * s)], axis=1)[rows, order]
+    lo = np.clip(np.maximum(order - span, (order + before) // 2), 0, s - 1)
+    hi = np.clip(np.minimum(order + span, (order + after + 1) // 2), 0, s - 1)
+    return prof[rows, hi] - prof[rows, lo]
 
 
 def _candidate_points(e: dict) -> np.ndarray:
@@ -453,14 +485,16 @@ def _circles_through(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> tuple[np
     return ux + ax, uy + ay, np.hypot(ux, uy)
 
 
-def outermost_edges(e: dict, min_fraction: float = 0.1, min_step: float = MIN_RIM_STEP) -> tuple[np.ndarray, np.ndarray]:
+def outermost_edges(e: dict, min_fraction: float = 0.1, min_step: float = MIN_RIM_STEP,
+                    local: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per profile, the outermost candidate with a log step of at least ``min_step`` and at least
     ``min_fraction`` of the profile's strongest derivative: inside the rim the ball's
     reflection is compressed into rings parallel to it (often stronger edges than the rim
-    itself), outside it the background is not."""
+    itself), outside it the background is not. ``local``: the step is measured between the
+    neighbouring edges (:func:`_local_steps`), not over a fixed ±3 px."""
     pts = _candidate_points(e)
     k = len(pts)
-    strong = (np.isfinite(e["radius"]) & (np.abs(e["step"]) >= min_step)
+    strong = (np.isfinite(e["radius"]) & (np.abs(e["local_step" if local else "step"]) >= min_step)
               & (e["strength"] >= min_fraction * e["strength"].max(axis=1, keepdims=True)))
     j = np.argmax(np.where(strong, e["radius"], -np.inf), axis=1)
     chosen = pts[np.arange(k), j]
@@ -537,7 +571,8 @@ def _interior_structure(log_small: np.ndarray, circle: Circle, scale: float) -> 
 def refine_circle(pixels: np.ndarray, start: Circle, *, floor: float | None = None,
                   log_small: np.ndarray | None = None, scale: float | None = None,
                   search: float | None = None, passes: int = 3, encoding: str = "linear",
-                  step_model: bool = True, origin: tuple[float, float] = (0.0, 0.0)) -> Detection:
+                  step_model: bool = True, origin: tuple[float, float] = (0.0, 0.0),
+                  strict_peaks: bool = False) -> Detection:
     """Sub-pixel refinement of a rough circle and its confidence score (see module docstring).
 
     ``search`` is the initial half-width (pixels) of the radial window around the rim
@@ -545,7 +580,8 @@ def refine_circle(pixels: np.ndarray, start: Circle, *, floor: float | None = No
     With ``step_model`` the circle is then refined by :func:`apply_rim_step` (``encoding``:
     "linear" radiance, or "display" sRGB values of an LDR frame). ``origin`` is where
     ``pixels``' top-left corner lies in the frame ``log_small`` was made from (``pixels`` may
-    be a region of the frame, see :func:`luminance_region`).
+    be a region of the frame, see :func:`luminance_region`). ``strict_peaks``: see
+    :func:`edge_candidates`.
     """
     pixels = _as_float(pixels)
     if floor is None:
@@ -556,12 +592,12 @@ def refine_circle(pixels: np.ndarray, start: Circle, *, floor: float | None = No
     polarity = 0
     for p in range(passes):
         n_angles = int(np.clip(2.0 * np.pi * circle.r / 1.5, 90, 1440))
-        e = edge_candidates(pixels, circle, half, n_angles, floor, polarity=polarity)
+        e = edge_candidates(pixels, circle, half, n_angles, floor, polarity=polarity, strict_peaks=strict_peaks)
         tol = 1.0 + 0.005 * circle.r
         if p == 0 or not OUTERMOST:
             pts, which = select_edges(e, circle, tol=max(0.75, 0.003 * circle.r), hypotheses=1000 if p == 0 else 0)
         else:
-            pts, which = outermost_edges(e)
+            pts, which = outermost_edges(e, local=LOCAL_STEP and encoding == "linear")
         rows = np.arange(len(pts))
         finite = np.isfinite(pts[:, 0])
         pts, which, rows = pts[finite], which[finite], rows[finite]
@@ -691,6 +727,11 @@ enclosing it (:func:`_outer_circle`); 0: off."""
 OUTER_INLIER_SLACK = 0.1
 """An enclosing circle replaces the winner with an inlier fraction down to this much lower than its."""
 
+STRICT_PEAKS = True
+"""The outer probe takes only edges that rise above their real neighbours (see
+:func:`edge_candidates`): its band starts where the winner's own blurred edge is still
+falling away, and that tail drew a consistent circle just inside the band's start."""
+
 
 def _outer_circle(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
     """``fit``, or a well-supported circle enclosing it just outside.
@@ -709,7 +750,8 @@ def _outer_circle(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
     c = fit.circle
     gap, width = max(1.0, 0.003 * c.r), max(2.0, OUTER_PROBE * c.r)
     try:
-        d = refine_circle(pixels, Circle(c.cx, c.cy, c.r + gap + width), search=width, step_model=False, **kwargs)
+        d = refine_circle(pixels, Circle(c.cx, c.cy, c.r + gap + width), search=width, step_model=False,
+                          strict_peaks=STRICT_PEAKS, **kwargs)
     except ProcessingError:
         return fit
     o = d.circle
@@ -982,7 +1024,7 @@ RIM_STARTS = (0.0, 1.0, 2.0, 3.0, 4.0)
 RIM_START_FRACTION = 0.004
 """The unit of ``RIM_STARTS`` as a fraction of the radius (at least one pixel)."""
 
-RIM_MIN_SUPPORT = 0.6
+RIM_MIN_SUPPORT = 0.5
 """A start's fit competes only with at least this fraction of the best-supported fit's inliers."""
 
 RIM_SELECT_PASSES = 1

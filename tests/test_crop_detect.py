@@ -418,6 +418,53 @@ def test_the_outer_probe_keeps_a_ball_with_nothing_round_outside_it():
         assert bd._outer_circle(img, fit) is fit
 
 
+def test_local_steps_give_each_edge_of_a_thin_ring_its_own_step():
+    """A 2 px ring 0.7 (log) brighter than both the ball inside it and the background outside:
+    over a fixed ±3 px window the ring's two edges cancel (step 0), between the neighbouring
+    edges each has its own (±0.7). Samples 0.5 px apart; edges at samples 20 and 24."""
+    prof = np.zeros((1, 48))
+    prof[0, 20:24] = 0.7
+    peak = np.zeros((1, 48), bool)
+    peak[0, [20, 24]] = True
+    order = np.array([[20, 24]])
+    local = bd._local_steps(prof, peak, order, span=6)
+    assert np.allclose(local, [[0.7, -0.7]])
+    fixed = prof[0, order + 6] - prof[0, order - 6]
+    assert np.allclose(fixed, 0.0)
+    step = np.where(np.arange(48) >= 20, 0.7, 0.0)[None]  # one edge, no neighbour: the whole ±span window
+    assert np.allclose(bd._local_steps(step, np.eye(1, 48, 20, dtype=bool), order[:, :1], span=6), 0.7)
+
+
+def _bright_rim_environment(width_px: float, r: float):
+    """The outermost ``width_px`` of an orthographic ball of radius r reflect a bright band
+    (1.5, twice the background once reflected), the rest a structured room about as bright
+    as the background: a strong rim edge that a defocus blur spreads outward."""
+    cap = -1.0 + 4.0 * width_px / r
+
+    def env(d):
+        x, y, z = d[..., 0], d[..., 1], d[..., 2]
+        room = 0.46 * (1.0 + 0.6 * np.sin(5 * x + 1.0) * np.cos(4 * y)) + 1.5 * np.exp(-(1 - y) * 20)
+        return np.where(z < cap, 1.5, room)[..., None] * np.ones(3)
+
+    return env
+
+
+def test_a_blurred_bright_rim_is_not_taken_for_a_rim_enclosing_it():
+    """Blurred by 1 px, a bright rim's edge still falls away 1–2 px outside it, where the outer
+    probe's band starts. With peaks taken only where the derivative rises above its real
+    neighbours (``STRICT_PEAKS``) the probe finds nothing there; counting the band's first
+    samples as peaks it took that tail for an enclosing rim, and the radius came out 1.3 px
+    large (measured)."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    w, h, cx, cy, r = 640, 480, 300.4, 250.7, 150.3
+    bg = 0.3 * (0.9 + 0.2 * smooth_noise(h, w, rng))
+    img = render_ortho_ball(w, h, cx, cy, r, env=_bright_rim_environment(3.0, r), background=bg, ss=4)
+    d = bd.detect_ball(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0))
+    assert np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.1 and abs(d.circle.r - r) < 0.2, d.circle
+
+
 @pytest.mark.bench
 def test_24_megapixel_detection_time():
     """A 6000×4000 frame (ball r = 812 px, textured background): detection ≤ 0.5 s of CPU time
