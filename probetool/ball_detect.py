@@ -531,7 +531,12 @@ def select_edges(e: dict, start: Circle, tol: float, hypotheses: int = 1000, see
             score = np.empty(hx.size, np.int64)
             for s0 in range(0, hx.size, 128):  # bounded memory: 128 hypotheses × all candidates
                 hxs, hys, hrs = (v[s0:s0 + 128, None].astype(np.float32) for v in (hx, hy, hr))
-                close = np.abs(np.hypot(flat[None, :, 0] - hxs, flat[None, :, 1] - hys) - hrs) < tol
+                dist = flat[None, :, 0] - hxs  # |‖p − c‖ − r| in place: a third of hypot's time
+                dist *= dist
+                dist += (flat[None, :, 1] - hys) ** 2
+                np.sqrt(dist, out=dist)
+                dist -= hrs
+                close = np.abs(dist, out=dist) < tol
                 hit = np.zeros((close.shape[0], k), bool)
                 rows_, cols_ = np.nonzero(close)
                 hit[rows_, owner[cols_]] = True
@@ -1132,44 +1137,43 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     k = pw.shape[0]
     m = (3 if rim_line is None else 2) + (1 if STEP_SQRT else 0)
     gsize = grid.size
-    # Normal equations of every window (line only, and the step model), solved in one batch.
-    n2 = np.empty((gsize, k, 2, 2))
-    r2 = np.empty((gsize, k, 2))
-    normal = np.empty((gsize, k, m, m))
-    rhs = np.empty((gsize, k, m))
-    total = np.empty((gsize, k))
-    total_y = np.empty((gsize, k))
-    wsum = np.empty((gsize, k))
-    wmean = np.empty((gsize, k))
-    counts = np.empty((gsize, k))
     wp = ww * pw
     scale = np.maximum(np.sqrt(np.sum(wp * pw, axis=1) / np.maximum(ww.sum(axis=1), 1e-30)), 1e-30)  # conditioning
     pn = pw / scale[:, None]
     wpn = ww * pn
     rim_offset = None if rim_line is None else rim_line[1] / scale  # g₀ in each profile's units
-    for g, t0 in enumerate(grid):
-        sel = (t >= t0 + lo) & (t <= t0 + hi)  # the window moves with the rim hypothesis
-        ts, ws, ps, wps = t[sel], ww[:, sel], pn[:, sel], wpn[:, sel]
-        x = (t0 - ts) / sigma
-        step = _norm_cdf(x)
-        ramp = [np.sqrt(sigma) * _blurred_sqrt(x)] if STEP_SQRT else []
-        total[g] = np.sum(wps * ps, axis=1)
-        wsum[g] = ws.sum(axis=1)
-        wmean[g] = np.sum(wps, axis=1)
-        counts[g] = np.count_nonzero(ws, axis=1)
-        line = np.stack([np.ones_like(ts), ts - t0], axis=1)  # the window without the step
-        n2[g] = (ws @ (line[:, :, None] * line[:, None, :]).reshape(-1, 4)).reshape(-1, 2, 2)
-        r2[g] = wps @ line
-        if rim_line is None:
-            basis = np.stack([np.ones_like(ts), ts - t0, step] + ramp, axis=1)  # S×(3|4)
-            ys, wys = ps, wps
-        else:  # level·(1 + (α − 1)·Φ) + g₀·Φ: the known g₀·Φ moves to the left-hand side
-            basis = np.stack([1.0 + (rim_line[0] - 1.0) * step, ts - t0] + ramp, axis=1)
-            ys = ps - rim_offset[:, None] * step[None, :]
-            wys = ws * ys
-        normal[g] = (ws @ (basis[:, :, None] * basis[:, None, :]).reshape(-1, m * m)).reshape(-1, m, m)
-        rhs[g] = wys @ basis
-        total_y[g] = np.sum(wys * ys, axis=1)
+    # Normal equations of every window (line only, and the step model) for every rim hypothesis
+    # t₀ at once: the bases are G×S (zero outside the window, which moves with t₀), and each
+    # sum over samples is one product of the K×S weighted profiles with an S×(G·…) matrix.
+    inside = ((t[None, :] >= grid[:, None] + lo) & (t[None, :] <= grid[:, None] + hi)).astype(np.float64)
+    rel = (t[None, :] - grid[:, None]) * inside  # t − t₀ in the window
+    x = (grid[:, None] - t[None, :]) / sigma
+    step = _norm_cdf(x) * inside
+    ramp = [np.sqrt(sigma) * _blurred_sqrt(x) * inside] if STEP_SQRT else []
+
+    def moments(basis: np.ndarray) -> np.ndarray:  # Σₛ w·bᵢ·bⱼ: G×K×n×n
+        n = basis.shape[2]
+        outer = (basis[..., :, None] * basis[..., None, :]).transpose(1, 0, 2, 3).reshape(basis.shape[1], -1)
+        return (ww @ outer).reshape(k, gsize, n, n).transpose(1, 0, 2, 3)
+
+    def project(a: np.ndarray, basis: np.ndarray) -> np.ndarray:  # Σₛ aₖ·bᵢ: G×K×n
+        return (a @ basis.transpose(1, 0, 2).reshape(basis.shape[1], -1)).reshape(k, gsize, -1).transpose(1, 0, 2)
+
+    total = ((wpn * pn) @ inside.T).T
+    wsum = (ww @ inside.T).T
+    wmean = (wpn @ inside.T).T
+    counts = ((ww != 0) @ inside.T).T
+    line = np.stack([inside, rel], axis=2)  # the window without the step
+    n2, r2 = moments(line), project(wpn, line)
+    if rim_line is None:
+        basis = np.stack([inside, rel, step] + ramp, axis=2)  # G×S×(3|4)
+        rhs, total_y = project(wpn, basis), total
+    else:  # level·(1 + (α − 1)·Φ) + g₀·Φ: the known g₀·Φ moves to the left-hand side
+        basis = np.stack([inside + (rim_line[0] - 1.0) * step, rel] + ramp, axis=2)
+        off = rim_offset[None, :]
+        rhs = project(wpn, basis) - off[..., None] * project(ww, basis * step[..., None])
+        total_y = total - 2.0 * off * ((wpn @ step.T).T) + off * off * ((ww @ (step * step).T).T)
+    normal = moments(basis)
     normal += (1e-9 * np.trace(normal, axis1=2, axis2=3) + 1e-9)[..., None, None] * np.eye(m)
     c = _solve_spd(normal, rhs)  # G×K×m
     sse = np.maximum(total_y - np.sum(c * rhs, axis=2), 0.0)
