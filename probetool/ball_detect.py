@@ -293,6 +293,19 @@ def fit_circle_algebraic(points: np.ndarray, weights: np.ndarray | None = None) 
     return Circle(cx + mx, cy + my, float(np.sqrt(r2)))
 
 
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a finite 1-D array (same value), without its overhead: it runs in every
+    robust-fit iteration."""
+    n = values.size
+    middle = np.partition(values, [(n - 1) // 2, n // 2])
+    return float(0.5 * (middle[(n - 1) // 2] + middle[n // 2]))
+
+
+def _mad_scale(residuals: np.ndarray) -> float:
+    """Robust residual scale 1.4826·median(|r − median(r)|) (the MAD, consistent for a Gaussian)."""
+    return 1.4826 * _median(np.abs(residuals - _median(residuals)))
+
+
 def fit_circle_geometric(points: np.ndarray, start: Circle, weights: np.ndarray | None = None,
                          iterations: int = 30, robust: bool = True,
                          max_scale: float | None = None) -> tuple[Circle, np.ndarray]:
@@ -313,7 +326,7 @@ def fit_circle_geometric(points: np.ndarray, start: Circle, weights: np.ndarray 
         dist = np.maximum(np.hypot(dx, dy), 1e-12)
         res = dist - r
         if robust:
-            scale = max(1.4826 * np.median(np.abs(res - np.median(res))), 0.05)
+            scale = max(_mad_scale(res), 0.05)
             if max_scale is not None:
                 scale = min(scale, max_scale)
             t = res / (4.685 * scale)
@@ -322,8 +335,11 @@ def fit_circle_geometric(points: np.ndarray, start: Circle, weights: np.ndarray 
         if np.count_nonzero(w) < 3:
             break
         jac = np.stack([-dx / dist, -dy / dist, -np.ones_like(dist)], axis=1)
-        sw = np.sqrt(w)
-        step, *_ = np.linalg.lstsq(jac * sw[:, None], -res * sw, rcond=None)
+        wjac = jac * w[:, None]  # normal equations: the Jacobian's columns are unit-scale, 3×3
+        try:
+            step = np.linalg.solve(wjac.T @ jac, -(wjac.T @ res))
+        except np.linalg.LinAlgError:  # all weight on one direction: no unique step
+            break
         cx, cy, r = cx + step[0], cy + step[1], r + step[2]
         if np.abs(step).max() < 1e-7:
             break
@@ -527,7 +543,8 @@ def select_edges(e: dict, start: Circle, tol: float, hypotheses: int = 1000, see
         if ok.any():
             hx, hy, hr = hx[ok], hy[ok], hr[ok]
             flat = pts.reshape(-1, 2)[present.reshape(-1)].astype(np.float32)
-            owner = np.repeat(np.arange(k), m)[present.reshape(-1)]
+            counts = np.count_nonzero(present, axis=1)  # each profile's candidates are contiguous in flat
+            group_starts = (np.cumsum(counts) - counts)[counts > 0]
             score = np.empty(hx.size, np.int64)
             for s0 in range(0, hx.size, 128):  # bounded memory: 128 hypotheses × all candidates
                 hxs, hys, hrs = (v[s0:s0 + 128, None].astype(np.float32) for v in (hx, hy, hr))
@@ -537,10 +554,7 @@ def select_edges(e: dict, start: Circle, tol: float, hypotheses: int = 1000, see
                 np.sqrt(dist, out=dist)
                 dist -= hrs
                 close = np.abs(dist, out=dist) < tol
-                hit = np.zeros((close.shape[0], k), bool)
-                rows_, cols_ = np.nonzero(close)
-                hit[rows_, owner[cols_]] = True
-                score[s0:s0 + 128] = hit.sum(axis=1)
+                score[s0:s0 + 128] = np.logical_or.reduceat(close, group_starts, axis=1).sum(axis=1)
             # Reflections inside the rim are compressed into rings concentric with it, which
             # are circles too, and the rim itself may be invisible where ball and background
             # match: among well-supported hypotheses take the largest.
@@ -1290,7 +1304,7 @@ def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) 
     alpha, offset = float(slopes[k]), float(offsets[k])
     for _ in range(iterations):
         res = y - (alpha * x + offset)
-        scale = max(1.4826 * np.median(np.abs(res - np.median(res))), 1e-12 * max(np.abs(y).max(), 1e-30))
+        scale = max(_mad_scale(res), 1e-12 * max(np.abs(y).max(), 1e-30))
         u = res / (4.685 * scale)
         w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
         if np.count_nonzero(w) < 12:
