@@ -56,6 +56,21 @@ given (a σ too large moves it inward, too small outward), so on a pure step it 
 to 0.4 px with noise and 0.7 px without; its result is accepted only within
 max(2 px, 1 % r) beyond its largest start.
 
+Three of the four orthographic HDR benchmark captures with a centre error above 1 px are
+blurred balls (σ ≈ 1.5 px) whose rim is invisible along a large arc: a dark reflection
+against an equally dark background, or a smooth ramp with no step. There the profiles'
+strongest edges are reflected features 2–4 px inside, and a circle moved toward the visible
+arc and shrunk by the same amount passes through both the true arc and those inner edges, so
+the geometric fit cannot tell them apart (the rim-step model drifts there even when started
+on the exact circle). In the fourth a background edge of the other polarity lies 9 px
+outside such an arc and the outermost-edge rule takes it (7 px off; requiring half the
+profile's strongest derivative instead of a tenth fixes it but raises the median centre
+error by 0.06 px and the size-range p95 by 0.37 px). The detector is also sensitive to tiny
+changes of the image on a few captures: relative perturbations of 1e-6 move 11 of the 98 HDR
+benchmark captures by more than 0.05 px (discrete choices: the rim line's least-median
+start, the best of the rim-step starts), so per-capture differences of up to ~0.3 px between
+two versions of the detector can be noise rather than a change in accuracy.
+
 Coordinates: continuous image coordinates with the top-left corner of the frame at (0, 0)
 and x to the right, y down, so pixel (row i, column j) has its centre at (j + ½, i + ½)
 (the texel convention of ``docs/conventions.md``). ``r`` is the silhouette radius in pixels.
