@@ -835,6 +835,48 @@ def _drop_nested(scored: list[Detection], min_confidence: float) -> list[Detecti
     return keep
 
 
+def rank_candidates(lum_small: np.ndarray, log_small: np.ndarray, floor: float, min_radius: float,
+                    max_radius: float, encoding: str = "linear") -> list[Detection]:
+    """Hough circles of the work image (radii in work-image pixels), each refined on it from the
+    starts of ``CANDIDATE_STARTS`` (the most confident kept), stage after stage of
+    ``HOUGH_STAGES`` until one is confident. A circle near an earlier one is a duplicate, and
+    skipped, only if the earlier one's refinement stayed near it."""
+    ranked: list[Detection] = []
+    seen: list[Circle] = []
+    confident = False
+    for stage in range(len(HOUGH_STAGES)):
+        for c in hough_candidates(log_small, min_radius, max_radius, stage):
+            if any(_near(c, o) for o in seen):
+                continue
+            tries = []
+            for factor in CANDIDATE_STARTS:
+                start = Circle(c.cx, c.cy, c.r * factor)
+                try:
+                    tries.append(refine_circle(lum_small, start, floor=floor, log_small=log_small, scale=1.0,
+                                               search=max(4.0, SEARCH_FRACTION * start.r), passes=2,
+                                               step_model=False, encoding=encoding))
+                except ProcessingError:
+                    tries.append(None)
+            if any(tries):
+                ranked.append(max((d for d in tries if d is not None), key=lambda d: d.confidence))
+            # Later Hough circles near this one are duplicates only if its refinement stayed near
+            # it: one that wandered off leaves its neighbourhood open to another start.
+            if not any(tries) or _near(ranked[-1].circle, c):
+                seen.append(c)
+            if tries[0] is not None and tries[0].confidence >= CONFIDENT:
+                confident = True
+        # Only a candidate's own (first) start may stop the search: a second start can lift a
+        # small decoy to the CONFIDENT score and hide the ball the next stage would find.
+        if stage >= HOUGH_ALWAYS - 1 and confident:
+            break
+    return ranked
+
+
+def _near(a: Circle, b: Circle) -> bool:
+    """Two circles within 10 % of ``b``'s radius in centre and in radius: the same candidate."""
+    return bool(np.hypot(a.cx - b.cx, a.cy - b.cy) <= 0.1 * b.r and abs(a.r - b.r) <= 0.1 * b.r)
+
+
 def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radius: float | None = None,
                 work_size: int = WORK_SIZE, min_confidence: float = MIN_CONFIDENCE, encoding: str = "linear",
                 step_model: bool = True) -> Detection:
@@ -860,31 +902,7 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
     if not hi > lo:
         raise InputError(f"radius bounds are empty (min {lo:g} px, max {hi:g} px)")
     # Rank the candidates on the work image, then refine the few best at full resolution.
-    ranked: list[Detection] = []
-    seen: list[Circle] = []
-    confident = False
-    for stage in range(len(HOUGH_STAGES)):
-        for c in hough_candidates(log_small, lo * scale, hi * scale, stage):
-            if any(np.hypot(c.cx - o.cx, c.cy - o.cy) <= 0.1 * o.r and abs(c.r - o.r) <= 0.1 * o.r for o in seen):
-                continue
-            seen.append(c)
-            tries = []
-            for factor in CANDIDATE_STARTS:
-                start = Circle(c.cx, c.cy, c.r * factor)
-                try:
-                    tries.append(refine_circle(lum_small, start, floor=floor, log_small=log_small, scale=1.0,
-                                               search=max(4.0, SEARCH_FRACTION * start.r), passes=2,
-                                               step_model=False, encoding=encoding))
-                except ProcessingError:
-                    tries.append(None)
-            if any(tries):
-                ranked.append(max((d for d in tries if d is not None), key=lambda d: d.confidence))
-            if tries[0] is not None and tries[0].confidence >= CONFIDENT:
-                confident = True
-        # Only a candidate's own (first) start may stop the search: a second start can lift a
-        # small decoy to the CONFIDENT score and hide the ball the next stage would find.
-        if stage >= HOUGH_ALWAYS - 1 and confident:
-            break
+    ranked = rank_candidates(lum_small, log_small, floor, lo * scale, hi * scale, encoding)
     ranked.sort(key=lambda d: d.confidence, reverse=True)
     ranked = _drop_nested(ranked, min_confidence)
     shortlist: list[Detection] = []

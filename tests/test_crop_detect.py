@@ -410,6 +410,37 @@ def test_a_strong_ring_just_inside_a_faint_rim_is_not_taken_for_the_ball():
     assert bd.MIN_CONFIDENCE <= d.confidence < 0.8  # the faint rim's contrast is reported, not hidden
 
 
+def test_a_hough_circle_near_one_whose_refinement_wandered_off_is_refined(monkeypatch):
+    """Two Hough circles 4 px and 3 px of radius apart (duplicates by position and size): the
+    first one's refinement goes to an inner edge, far from its start, so the second is still
+    refined, and it finds the ball. Skipping it (as a duplicate of the raw first circle) lost
+    the ball on real 8-bit captures whose first Hough circle sat 12 px off."""
+    rng = np.random.default_rng(5)
+    cx, cy, r = 170.3, 118.6, 62.4
+    img = render_ortho_ball(320, 240, cx, cy, r, background=0.6 * smooth_noise(240, 320, rng)).astype(np.float32)
+    lum_small, log_small, scale, floor = bd.work_image(img, bd.WORK_SIZE)
+    assert scale == 1.0
+    wanders, near = bd.Circle(168.3, 118.6, 49.9), bd.Circle(172.3, 118.6, 53.0)
+    assert bd._near(near, wanders)
+
+    def on_ball(d):
+        return np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 2.0 and abs(d.circle.r - r) < 2.0
+
+    def hough(*circles):  # the first Hough stage finds these, the later ones nothing
+        return lambda log_small, lo, hi, stage=0, **kw: list(circles) if stage == 0 else []
+
+    monkeypatch.setattr(bd, "hough_candidates", hough(wanders))
+    alone = bd.rank_candidates(lum_small, log_small, floor, 8.0, 130.0)
+    assert len(alone) == 1 and not on_ball(alone[0]) and not bd._near(alone[0].circle, wanders)
+    monkeypatch.setattr(bd, "hough_candidates", hough(wanders, near))
+    ranked = bd.rank_candidates(lum_small, log_small, floor, 8.0, 130.0)
+    assert len(ranked) == 2 and on_ball(ranked[1]) and ranked[1].confidence > 0.9
+    # One whose refinement stays put still hides its duplicates (no refinement twice over).
+    ball, twin = bd.Circle(cx, cy, r), bd.Circle(cx + 2.0, cy, r + 2.0)
+    monkeypatch.setattr(bd, "hough_candidates", hough(ball, twin))
+    assert len(bd.rank_candidates(lum_small, log_small, floor, 8.0, 130.0)) == 1
+
+
 def test_the_outer_probe_keeps_a_ball_with_nothing_round_outside_it():
     """On the textured scenes the probe finds no well-supported enclosing circle: the fit is kept as is."""
     for seed in range(3):
