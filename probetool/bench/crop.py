@@ -365,10 +365,11 @@ def run(quick: bool, out_dir: Path) -> str:
              f"Ball detection on {len(cases)} `synth` captures (1024×768, ortho ball r = 46…230 px at random "
              "positions, environments: the shared CC0/probe lat-long maps, defocus blur σ ∈ {0, 0.7, 1.5} px, "
              "shot + read noise, then either sRGB 8-bit (one bracket) or kept linear and unclipped (a merged HDR)). "
-             "Truth: the exact outline from `synth` (pixel centres at j + ½ in both). Misses (no ball, or a wrong "
-             "object) count as infinite error. The 8-bit frame is detected with `encoding=\"display\"` (sRGB "
-             "decoded, clipped samples censored in the rim-step fit). The *edge points only* rows are the same "
-             "detector without its final blurred-step rim model (the previous method), run side by side.", "",
+             "Truth: the exact outline from `synth` (pixel centres at j + ½ in both). A miss (no ball found) "
+             "counts as an infinite error, a wrong object with its own (large) error. The 8-bit frame is detected "
+             "with `encoding=\"display\"` (sRGB decoded, clipped samples censored in the rim-step fit). The "
+             "*edge points only* rows are the same detector without its final blurred-step rim model (the "
+             "previous method), run side by side.", "",
              ]
     table, summary = _table(rows)
     lines += table
