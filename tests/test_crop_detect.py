@@ -382,16 +382,16 @@ def test_restarts_keep_the_ball_and_never_lower_the_confidence(seed, dx, dr):
         assert np.hypot(best.circle.cx - fit.circle.cx, best.circle.cy - fit.circle.cy) <= 0.15 * fit.circle.r
 
 
-def _outer_ring_environment(width_px: float, r: float):
+def _rim_band_environment(width_px: float, r: float, band: float, room: float):
     """An environment whose reflection fills the outermost ``width_px`` of an orthographic ball of
-    radius r with a grey close to the background's (the directions within acos(1 − 4w/r) of −Z),
-    and the rest with a dark, structured room: the rim is a faint edge, a ring w inside it a strong one."""
+    radius r with a flat grey ``band`` (the directions within acos(1 − 4w/r) of −Z), and the
+    rest with a structured room of mean level ``room`` plus a bright lamp overhead."""
     cap = -1.0 + 4.0 * width_px / r
 
     def env(d):
         x, y, z = d[..., 0], d[..., 1], d[..., 2]
-        room = 0.06 * (1.0 + 0.6 * np.sin(5 * x + 1.0) * np.cos(4 * y)) + 1.5 * np.exp(-(1 - y) * 20)
-        return np.where(z < cap, 0.37, room)[..., None] * np.ones(3)
+        lit = room * (1.0 + 0.6 * np.sin(5 * x + 1.0) * np.cos(4 * y)) + 1.5 * np.exp(-(1 - y) * 20)
+        return np.where(z < cap, band, lit)[..., None] * np.ones(3)
 
     return env
 
@@ -404,7 +404,8 @@ def test_a_strong_ring_just_inside_a_faint_rim_is_not_taken_for_the_ball():
     rng = np.random.default_rng(3)
     w, h, cx, cy, r = 640, 480, 300.4, 250.7, 150.3
     bg = 0.3 * (0.9 + 0.2 * smooth_noise(h, w, rng))
-    img = render_ortho_ball(w, h, cx, cy, r, env=_outer_ring_environment(6.0, r), background=bg, ss=4).astype(np.float32)
+    env = _rim_band_environment(6.0, r, band=0.37, room=0.06)  # the band reflected (0.24) 20 % below the background
+    img = render_ortho_ball(w, h, cx, cy, r, env=env, background=bg, ss=4).astype(np.float32)
     d = bd.detect_ball(img)
     assert np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.25 and abs(d.circle.r - r) < 0.25, d.circle
     assert bd.MIN_CONFIDENCE <= d.confidence < 0.8  # the faint rim's contrast is reported, not hidden
@@ -466,20 +467,6 @@ def test_local_steps_give_each_edge_of_a_thin_ring_its_own_step():
     assert np.allclose(bd._local_steps(step, np.eye(1, 48, 20, dtype=bool), order[:, :1], span=6), 0.7)
 
 
-def _bright_rim_environment(width_px: float, r: float):
-    """The outermost ``width_px`` of an orthographic ball of radius r reflect a bright band
-    (1.5, twice the background once reflected), the rest a structured room about as bright
-    as the background: a strong rim edge that a defocus blur spreads outward."""
-    cap = -1.0 + 4.0 * width_px / r
-
-    def env(d):
-        x, y, z = d[..., 0], d[..., 1], d[..., 2]
-        room = 0.46 * (1.0 + 0.6 * np.sin(5 * x + 1.0) * np.cos(4 * y)) + 1.5 * np.exp(-(1 - y) * 20)
-        return np.where(z < cap, 1.5, room)[..., None] * np.ones(3)
-
-    return env
-
-
 def test_a_blurred_bright_rim_is_not_taken_for_a_rim_enclosing_it():
     """Blurred by 1 px, a bright rim's edge still falls away 1–2 px outside it, where the outer
     probe's band starts. With peaks taken only where the derivative rises above its real
@@ -491,7 +478,8 @@ def test_a_blurred_bright_rim_is_not_taken_for_a_rim_enclosing_it():
     rng = np.random.default_rng(3)
     w, h, cx, cy, r = 640, 480, 300.4, 250.7, 150.3
     bg = 0.3 * (0.9 + 0.2 * smooth_noise(h, w, rng))
-    img = render_ortho_ball(w, h, cx, cy, r, env=_bright_rim_environment(3.0, r), background=bg, ss=4)
+    env = _rim_band_environment(3.0, r, band=1.5, room=0.46)  # the band reflected (0.98) about 3× the background
+    img = render_ortho_ball(w, h, cx, cy, r, env=env, background=bg, ss=4)
     d = bd.detect_ball(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0))
     assert np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.1 and abs(d.circle.r - r) < 0.2, d.circle
 
