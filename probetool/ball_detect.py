@@ -66,9 +66,10 @@ on the exact circle). In the fourth a background edge of the other polarity lies
 outside such an arc and the outermost-edge rule takes it (7 px off; requiring half the
 profile's strongest derivative instead of a tenth fixes it but raises the median centre
 error by 0.06 px and the size-range p95 by 0.37 px). The detector is also sensitive to tiny
-changes of the image on a few captures: relative perturbations of 1e-6 move 11 of the 98 HDR
-benchmark captures by more than 0.05 px (discrete choices: the rim line's least-median
-start, the best of the rim-step starts), so per-capture differences of up to ~0.3 px between
+changes of the image on a few captures: relative perturbations of 1e-6 move 15 of the 98 HDR
+benchmark captures by more than 0.05 px, one by 1 px (discrete choices: which profiles set
+the blur estimate, the rim line's least-median start, the best of the rim-step starts;
+measured in the benchmark), so per-capture differences of a few tenths of a pixel between
 two versions of the detector can be noise rather than a change in accuracy.
 
 Coordinates: continuous image coordinates with the top-left corner of the frame at (0, 0)

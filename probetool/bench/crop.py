@@ -358,6 +358,7 @@ def run(quick: bool, out_dir: Path) -> str:
     photo_rows, photo_counts = _photometric_rows(persp_cases)
 
     check = truth_check(cases)
+    stability = _stability(cases[:4] if quick else cases + size_cases + persp_cases)
     big = _timing_24mp(quick)
     unwrap_rows = _unwrap_accuracy(quick)
 
@@ -412,6 +413,13 @@ def run(quick: bool, out_dir: Path) -> str:
               "this start: the +0.74 px above). A window symmetric about the rim is insensitive to σ on pure steps "
               "and a fixed window with a maximum-likelihood σ is unbiased there (±0.03 px), but both were worse on "
               "the textured maps, so the detector keeps the short inner window.", ""]
+    lines += [f"Sensitivity: {stability['n']} HDR captures above, each detected again on {stability['copies']} copies "
+              f"multiplied by 1 + {stability['relative']:g}·N(0, 1) per sample. The centre moves by "
+              f"{stability['median']:.4f} px at the median, {stability['p90']:.3f} px at p90 and {stability['max']:.3f} px "
+              f"at most; {stability['moved']} captures move by more than 0.05 px (discrete choices inside the "
+              "detector: which profiles set the blur estimate, the rim line's start, the best of the rim-step "
+              "starts). Per-capture differences of that "
+              "size between two versions of the detector are not evidence either way.", ""]
     lines += [f"24 MP frame (6000×4000, ball r = {big['r']:.0f} px): detection {big['seconds']:.3f} s wall, "
               f"{big['cpu']:.3f} s CPU (median of {big['repeats']}; load average {_load():.1f} on this machine), centre error {big['centre_err']:.3f} px, radius error "
               f"{big['radius_err_pct']:.3f} %. Target ≤ 0.5 s. OpenCV HoughCircles (the peer above) on the same frame, "
@@ -433,6 +441,35 @@ def run(quick: bool, out_dir: Path) -> str:
         lines += ["", f"Plot: `{plot.name}` (time against centre error per capture)."]
     lines += ["", f"Command: `{COMMAND}`" + (" (quick)" if quick else "")]
     return "\n".join(lines) + "\n"
+
+
+def _stability(cases: list[dict], copies: int = 2, relative: float = 1e-6) -> dict:
+    """Spread (max − min) of the detected centre over each HDR capture and ``copies`` copies of it
+    multiplied by (1 + relative·N(0, 1)): how much of a per-capture difference is chaos."""
+    from probetool import ball_detect
+
+    spreads = []
+    for k, case in enumerate(cases):
+        hdr = case["capture"]["hdr"].astype(np.float32)
+        rng = np.random.default_rng(k)
+        centres = []
+        for c in range(copies + 1):
+            image = hdr if c == 0 else (hdr * (1.0 + relative * rng.standard_normal(hdr.shape))).astype(np.float32)
+            try:
+                circle = ball_detect.detect_ball(image).circle
+                centres.append((circle.cx, circle.cy))
+            except ProbeError:
+                centres.append((np.inf, np.inf))
+        centres = np.asarray(centres)
+        found = np.isfinite(centres[:, 0])
+        if found.all():
+            spreads.append(np.hypot(*(centres[:, None, :] - centres[None, :, :]).transpose(2, 0, 1)).max())
+        else:  # missed on every copy: no spread; on some: unbounded
+            spreads.append(0.0 if not found.any() else np.inf)
+    spreads = np.asarray(spreads)
+    return {"n": len(cases), "copies": copies, "relative": relative, "median": float(np.median(spreads)),
+            "p90": float(np.percentile(spreads, 90)), "max": float(spreads.max()),
+            "moved": int(np.count_nonzero(spreads > 0.05))}
 
 
 def _load() -> float:
