@@ -418,8 +418,8 @@ def run(quick: bool, out_dir: Path) -> str:
               f"{stability['median']:.4f} px at the median, {stability['p90']:.3f} px at p90 and {stability['max']:.3f} px "
               f"at most; {stability['moved']} captures move by more than 0.05 px (discrete choices inside the "
               "detector: which profiles set the blur estimate, the rim line's start, the best of the rim-step "
-              "starts). Per-capture differences of that "
-              "size between two versions of the detector are not evidence either way.", ""]
+              "starts). Per-capture differences of that size between two versions of the detector are not "
+              "evidence either way.", ""]
     lines += [f"24 MP frame (6000×4000, ball r = {big['r']:.0f} px): detection {big['seconds']:.3f} s wall, "
               f"{big['cpu']:.3f} s CPU (median of {big['repeats']}; load average {_load():.1f} on this machine), centre error {big['centre_err']:.3f} px, radius error "
               f"{big['radius_err_pct']:.3f} %. Target ≤ 0.5 s. OpenCV HoughCircles (the peer above) on the same frame, "
@@ -463,7 +463,7 @@ def _stability(cases: list[dict], copies: int = 2, relative: float = 1e-6) -> di
         centres = np.asarray(centres)
         found = np.isfinite(centres[:, 0])
         if found.all():
-            spreads.append(np.hypot(*(centres[:, None, :] - centres[None, :, :]).transpose(2, 0, 1)).max())
+            spreads.append(np.linalg.norm(centres[:, None] - centres[None], axis=2).max())  # largest pairwise distance
         else:  # missed on every copy: no spread; on some: unbounded
             spreads.append(0.0 if not found.any() else np.inf)
     spreads = np.asarray(spreads)
