@@ -1089,8 +1089,8 @@ RIM_SELECT_GRID_PX = 0.1
 RIM_LINE = True
 """Tie every profile's rim value to its background by one line for the whole ball,
 rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
-Linear (HDR) pixels only, as are the several starts of ``RIM_STARTS``: on 8-bit display
-frames, clipped and quantised, neither helped (benchmark, 2026-12)."""
+Linear (HDR) pixels only: on 8-bit display frames, clipped and quantised, it did not help
+(benchmark, 2026-12)."""
 
 STEP_INSIDE = (0.5, 0.5)
 """The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
@@ -1415,8 +1415,7 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
 
     The step model converges only within about a pixel of the rim, and the edge-point circle
     tends to sit inside it (on the first bright reflected feature), so it is started from
-    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r) (linear pixels; display
-    frames: one start), sigma estimated once. After ``RIM_SELECT_PASSES`` passes from each
+    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r), sigma estimated once. After ``RIM_SELECT_PASSES`` passes from each
     (on a ``RIM_SELECT_GRID_PX`` grid: choosing needs less than finishing),
     the fit whose edge points agree best with their circle (least residual RMS, among fits
     that keep at least ``RIM_MIN_SUPPORT`` of the best-supported fit's inlier profiles) wins
@@ -1433,7 +1432,7 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
         sigma = estimate_rim_blur(_as_float(pixels), c, encoding)
     except ProcessingError:
         return detection
-    starts = RIM_STARTS if encoding == "linear" else (0.0,)
+    starts = RIM_STARTS
     rim_line = RIM_LINE and encoding == "linear"
     fits = []
     select = RIM_SELECT_PASSES if len(starts) > 1 else STEP_PASSES
