@@ -211,12 +211,12 @@ def scene_needs(scene_path: str | os.PathLike) -> SceneNeeds:
     lows, highs, diffuse = [], [], False
     for m in scene.materials:
         r_lo = r_hi = float(m.roughness)
-        met_lo = met_hi = float(m.metallic)
+        met_lo = float(m.metallic)
         tex = m.metallic_roughness_texture
         if tex is not None and tex.ndim == 3 and tex.shape[2] >= 3:
             g, b = tex[..., 1], tex[..., 2]
             r_lo, r_hi = float(m.roughness * g.min()), float(m.roughness * g.max())
-            met_lo, met_hi = float(m.metallic * b.min()), float(m.metallic * b.max())
+            met_lo = float(m.metallic * b.min())
         lows.append(r_lo)
         highs.append(r_hi)
         base = np.asarray(m.base_color, dtype=float)
@@ -316,13 +316,11 @@ def plan(capture: Capture, bundle: Path, options: BakeOptions) -> tuple[list[Ste
                {"cube": ".exr"}, [env_source] if not upstream else [], upstream)
     # 4. SH for the diffuse term.
     want_diffuse = not options.no_diffuse and (needs.diffuse if needs else True)
-    sh_step = None
     if want_diffuse:
-        sh_step = add("sh", ["--order", str(options.sh_order)], {"sh": ".json"}, [], [cube])
+        add("sh", ["--order", str(options.sh_order)], {"sh": ".json"}, [], [cube])
     else:
         notes.append("sh: skipped (" + ("--no-diffuse" if options.no_diffuse else "no material has a diffuse term") + ")")
     # 5. The GGX specular chain, over the roughness the scene needs.
-    spec_step = None
     if options.diffuse_only:
         notes.append("prefilter: skipped (--diffuse-only)")
     else:
@@ -333,11 +331,10 @@ def plan(capture: Capture, bundle: Path, options: BakeOptions) -> tuple[list[Ste
             first, last = needed_levels(rng, levels)
             args += ["--level-range", f"{first},{last}"]
             notes.append(f"prefilter: levels {first}…{last} of {levels} cover roughness {rng[0]:.3g}…{rng[1]:.3g}")
-        spec_step = add("prefilter", args, {"specular": ".ktx2"}, [], [cube])
+        add("prefilter", args, {"specular": ".ktx2"}, [], [cube])
     # 6. The BRDF LUT: environment-independent, from the per-user cache.
-    lut_step = None
     if not options.diffuse_only or want_diffuse:
-        lut_step = add("lut", ["--size", str(options.lut_size)], {"lut": ".exr"}, [], [])
+        add("lut", ["--size", str(options.lut_size)], {"lut": ".exr"}, [], [])
     return steps, notes
 
 

@@ -328,7 +328,6 @@ def test_all_frames_saturated_is_a_clear_error():
        steps=st.lists(st.floats(0.2, 3.0), min_size=6, max_size=6))
 def test_property_random_monotone_response(seed, log_range, steps):
     """Random monotone response + scene range 1e-4 … 1e6: finite output, accurate where well exposed."""
-    rng = np.random.default_rng(seed)
     knots_y = np.concatenate([[0.0], np.cumsum(steps)])
     knots_y /= knots_y[-1]
     knots_x = np.linspace(0, 1, knots_y.size) ** 2.0
