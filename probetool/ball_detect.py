@@ -1415,14 +1415,14 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
 
     The step model converges only within about a pixel of the rim, and the edge-point circle
     tends to sit inside it (on the first bright reflected feature), so it is started from
-    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r), sigma estimated once. After ``RIM_SELECT_PASSES`` passes from each
-    (on a ``RIM_SELECT_GRID_PX`` grid: choosing needs less than finishing),
-    the fit whose edge points agree best with their circle (least residual RMS, among fits
-    that keep at least ``RIM_MIN_SUPPORT`` of the best-supported fit's inlier profiles) wins
-    — profiles converge on one circle only at the rim itself — and alone runs the remaining
-    passes. The edge-point circle is kept when the step model cannot be fitted (too few
-    unclipped, contrasted profiles) or moves it by more than max(2 px, 1 % r) beyond the
-    largest start.
+    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r), sigma estimated once.
+    After ``RIM_SELECT_PASSES`` passes from each (on a ``RIM_SELECT_GRID_PX`` grid: choosing
+    needs less than finishing), the fit whose edge points agree best with their circle
+    (least residual RMS, among fits that keep at least ``RIM_MIN_SUPPORT`` of the
+    best-supported fit's inlier profiles) wins — profiles converge on one circle only at the
+    rim itself — and alone runs the remaining passes. The edge-point circle is kept when the
+    step model cannot be fitted (too few unclipped, contrasted profiles) or moves it by more
+    than max(2 px, 1 % r) beyond the largest start.
     """
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
