@@ -54,7 +54,19 @@ Pixel conventions are not the cause: on a uniform environment (a pure step) the 
 land on the truth to 0.02 px. The rim-step model's position follows the blur width σ it is
 given (a σ too large moves it inward, too small outward), so on a pure step it is off by up
 to 0.4 px with noise and 0.7 px without; its result is accepted only within
-max(2 px, 1 % r) beyond its largest start.
+max(2 px, 1 % r) beyond its largest start. σ is itself estimated about the edge-point
+circle, and a circle 1 px too large gives a σ 0.25–0.4 px too small (blur 1.5 px, r ≈ 50 px),
+which moves the rim outward by about as much again: a start error of the edge points on a
+small blurred ball largely persists (a start 0.99 px too large ends 1.09 px too large; the
+largest HDR radius errors). Searching ±3 px instead of ±1 px for each profile's rim in the
+blur estimate makes σ independent of the start but overstates it by the reflected rings
+(ortho radius p95 1.59 → 1.16 %, median centre error 0.16 → 0.21 px; benchmark, 2026-12).
+On 8-bit frames of a dark ball against a background clipped nearly all round, the edge
+points lie where the log-luminance is steepest, toward the dark side by more than the ±1 px
+in which they are re-located on linear luminance (1.3–2.3 px inside on balls of r ≈ 50 px),
+and few profiles keep unclipped background for the rim-step model (26–83 of about 200), so
+σ comes out at its floor (0.5–0.6 px for a 1.5 px blur) and the rim ends 0.6–1.3 px inside.
+Merging the brackets first (HDR) removes both the clipping and this bias.
 
 Three of the four orthographic HDR benchmark captures with a centre error above 1 px are
 blurred balls (σ ≈ 1.5 px) whose rim is invisible along a large arc: a dark reflection
