@@ -336,6 +336,22 @@ def test_synth_truth_and_detector_share_the_pixel_centre_convention(radius, blur
     assert abs(d.circle.r - r) < tol and np.hypot(d.circle.cx - cx, d.circle.cy - cy) < tol
 
 
+@pytest.mark.parametrize("radius,blur", [(80.0, 0.7), (50.0, 0.0)])
+def test_display_frames_start_the_rim_step_from_several_circles(radius, blur):
+    """An 8-bit frame (uniform environment, noise, background unclipped) whose edge-point
+    circle sits 3 px inside the rim: the rim-step model, started from that circle grown by
+    each of ``RIM_STARTS``, reaches the rim to within 1 px (measured 0.51 and 0.50 px inside;
+    from one start it stays 3.0–3.8 px inside, beyond its ±1.5 px search)."""
+    cap = _uniform_capture(radius, blur, noise=True)
+    cx, cy, r = cap["truth"]
+    start = bd.Detection(circle=bd.Circle(cx, cy, r - 3.0), confidence=1.0, residual_rms=0.0, inlier_fraction=1.0,
+                         contrast=1.0, structure=1.0, frame_fraction=1.0, polarity=0, edge_points=np.zeros((0, 2)),
+                         inliers=np.zeros(0, bool))
+    d = bd.apply_rim_step(cap["frame"], start, "display")
+    assert "rim-step" in d.method
+    assert abs(d.circle.r - r) < 1.0 and np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.3, d.circle
+
+
 @pytest.mark.parametrize("blur,sigma_max", [(0.0, 0.8), (1.5, 1.45)])
 def test_noise_does_not_widen_the_rim_blur_estimate(blur, sigma_max):
     """A pure step (uniform environment) with the benchmark's shot/read noise, r 50 and 150 px:
