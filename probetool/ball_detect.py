@@ -1206,7 +1206,7 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     # t₀ at once: the bases are G×S (zero outside the window, which moves with t₀), and each
     # sum over samples is one product of the K×S weighted profiles with an S×(G·…) matrix.
     inside = ((t[None, :] >= grid[:, None] + lo) & (t[None, :] <= grid[:, None] + hi)).astype(np.float64)
-    rel = (t[None, :] - grid[:, None]) * inside  # t − t₀ in the window
+    from_rim = (t[None, :] - grid[:, None]) * inside  # t − t₀ in the window
     x = (grid[:, None] - t[None, :]) / sigma
     step = _norm_cdf(x) * inside
     ramp = [np.sqrt(sigma) * _blurred_sqrt(x) * inside] if STEP_SQRT else []
@@ -1223,13 +1223,13 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     wsum = (ww @ inside.T).T
     wmean = (wpn @ inside.T).T
     counts = ((ww != 0) @ inside.T).T
-    line = np.stack([inside, rel], axis=2)  # the window without the step
+    line = np.stack([inside, from_rim], axis=2)  # the window without the step
     n2, r2 = moments(line), project(wpn, line)
     if rim_line is None:
-        basis = np.stack([inside, rel, step] + ramp, axis=2)  # G×S×(3|4)
+        basis = np.stack([inside, from_rim, step] + ramp, axis=2)  # G×S×(3|4)
         rhs, total_y = project(wpn, basis), total
     else:  # level·(1 + (α − 1)·Φ) + g₀·Φ: the known g₀·Φ moves to the left-hand side
-        basis = np.stack([inside + (rim_line[0] - 1.0) * step, rel] + ramp, axis=2)
+        basis = np.stack([inside + (rim_line[0] - 1.0) * step, from_rim] + ramp, axis=2)
         off = rim_offset[None, :]
         rhs = project(wpn, basis) - off[..., None] * project(ww, basis * step[..., None])
         total_y = total - 2.0 * off * ((wpn @ step.T).T) + off * off * ((ww @ (step * step).T).T)
@@ -1444,18 +1444,17 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
         sigma = estimate_rim_blur(_as_float(pixels), c, encoding)
     except ProcessingError:
         return detection
-    starts = RIM_STARTS
     rim_line = RIM_LINE and encoding == "linear"
     fits = []
-    select = RIM_SELECT_PASSES if len(starts) > 1 else STEP_PASSES
-    for grow in starts:
+    select = RIM_SELECT_PASSES if len(RIM_STARTS) > 1 else STEP_PASSES
+    for grow in RIM_STARTS:
         try:
             fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
                                         rim_line=rim_line, passes=select,
-                                        grid_px=RIM_SELECT_GRID_PX if len(starts) > 1 else STEP_GRID_PX))
+                                        grid_px=RIM_SELECT_GRID_PX if len(RIM_STARTS) > 1 else STEP_GRID_PX))
         except ProcessingError:
             continue
-    limit = max(2.0, 0.01 * c.r) + max(starts) * unit
+    limit = max(2.0, 0.01 * c.r) + max(RIM_STARTS) * unit
     fits = [f for f in fits if np.isfinite([f[0].cx, f[0].cy, f[0].r]).all() and np.isfinite(f[3]["rim_rms_px"])
             and np.hypot(f[0].cx - c.cx, f[0].cy - c.cy) <= limit and abs(f[0].r - c.r) <= limit]
     if not fits:
