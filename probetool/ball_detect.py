@@ -39,7 +39,9 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    the inlier test, dark discs the structure test; round highlights reflected inside the
    ball are dropped because they lie inside a larger plausible circle. A winner with fewer
    than 80 % inliers (part of the rim plus an arc of a reflected ring) is refined again from
-   circles 4 % larger, smaller and shifted; a restart replaces it only when it scores
+   circles 4 % larger, smaller and shifted (below 60 %, also from circles shifted 8 % in eight
+   directions: a wrong circle through the boundary of a clipped reflection on one side and a
+   background edge on the other); a restart replaces it only when it scores
    clearly higher *and* fits the same ball (:func:`_best_of_restarts`). Last, the winner is
    probed for a well-supported circle enclosing it within about 6 % of r, which replaces it:
    a faint rim just outside a strong reflected ring (:func:`_outer_circle`).
@@ -746,16 +748,29 @@ RESTARTS = ((1.0, 0.0, 0.0), (1.04, 0.0, 0.0), (0.96, 0.0, 0.0), (1.0, 0.04, 0.0
 """Restart circles (r factor, x shift, y shift; shifts as fractions of r) around a weak fit."""
 
 
+WIDE_BELOW = 0.6
+"""A fit with fewer inliers than this is restarted from :data:`WIDE_RESTARTS` as well."""
+
+WIDE_RESTARTS = tuple((k, 0.08 * np.cos(a), 0.08 * np.sin(a)) for k in (0.96, 1.0) for a in np.arange(8) * np.pi / 4)
+"""Restart circles shifted 8 % of r in eight directions, at the fit's radius and 4 % smaller:
+on 8-bit frames a clipped reflection inside the ball can draw a circle through its own boundary
+on one side and a background edge outside the ball on the other, whose basin the 4 % restarts
+do not leave. Five 8-bit benchmark captures 4.6–15.6 px off (1.5–15 % of r) end 0.07–1.09 px
+off; three others move 0.4–0.7 px the wrong way, and HDR captures do not change."""
+
+
 def _best_of_restarts(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
     """The most confident of ``fit`` and the fits from :data:`RESTARTS` around it.
 
     A weak fit (few inliers) has usually locked onto part of the rim plus an arc of a ring
     reflected just inside it, or a partial arc of a wrong circle: its RANSAC consensus won by
     a few profiles. Restarting the edge search from circles a few per cent larger, smaller
-    and shifted lets the full rim win on the score (inlier fraction × contrast × structure)."""
+    and shifted lets the full rim win on the score (inlier fraction × contrast × structure);
+    a fit with fewer than ``WIDE_BELOW`` inliers is also restarted from :data:`WIDE_RESTARTS`."""
     best = fit
     c = fit.circle
-    for k, dx, dy in RESTARTS:
+    starts = RESTARTS + (WIDE_RESTARTS if fit.inlier_fraction < WIDE_BELOW else ())
+    for k, dx, dy in starts:
         start = Circle(c.cx + dx * c.r, c.cy + dy * c.r, c.r * k)
         try:
             d = refine_circle(pixels, start, search=max(3.0, 0.06 * c.r), step_model=False, **kwargs)

@@ -398,6 +398,21 @@ def test_restarts_keep_the_ball_and_never_lower_the_confidence(seed, dx, dr):
         assert np.hypot(best.circle.cx - fit.circle.cx, best.circle.cy - fit.circle.cy) <= 0.15 * fit.circle.r
 
 
+def test_a_weak_fit_far_off_the_ball_is_restarted_from_wider_shifts(monkeypatch):
+    """A fit started 12 % of r off a textured ball (r 117 px) locks onto a wrong circle 13.8 px
+    off with 24 % inliers, and the 4 % restarts keep it there; the restarts shifted 8 % in
+    eight directions (``WIDE_RESTARTS``, for fits below ``WIDE_BELOW`` inliers) find the ball
+    (0.25 px measured)."""
+    img, (cx, cy, r) = _scene(4, rmin=60, rmax=120)
+    fit = bd.refine_circle(img, bd.Circle(cx + 0.12 * r, cy, 1.03 * r), search=max(3.0, 0.06 * r), step_model=False)
+    assert np.hypot(fit.circle.cx - cx, fit.circle.cy - cy) > 5.0 and fit.inlier_fraction < bd.WIDE_BELOW
+    best = bd._best_of_restarts(img, fit)
+    assert np.hypot(best.circle.cx - cx, best.circle.cy - cy) < 1.0 and abs(best.circle.r - r) < 1.0
+    monkeypatch.setattr(bd, "WIDE_RESTARTS", ())
+    narrow = bd._best_of_restarts(img, fit)
+    assert np.hypot(narrow.circle.cx - cx, narrow.circle.cy - cy) > 5.0
+
+
 def _rim_band_environment(width_px: float, r: float, band: float, room: float):
     """An environment whose reflection fills the outermost ``width_px`` of an orthographic ball of
     radius r with a flat grey ``band`` (the directions within acos(1 − 4w/r) of −Z), and the
