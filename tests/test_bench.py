@@ -44,3 +44,28 @@ def test_assemble_puts_saved_sections_together_without_running(run_cli, tmp_path
 def test_assemble_of_a_missing_section_is_an_input_error(run_cli, tmp_path):
     code, _, err = run_cli("bench", "--assemble", "--only", "sh", "--out", tmp_path)
     assert code == 2 and "run probetool bench --only sh first" in err
+
+
+def test_crop_conditions_table_splits_by_blur_and_size_and_counts_the_targets_met():
+    """Two sets pooled: sharp captures all within the targets, blurred small ones far off."""
+    import numpy as np
+
+    from probetool.bench.crop import _conditions_table
+
+    def case(blur, r):
+        return {"blur": blur, "capture": {"truth": (0.0, 0.0, r)}}
+
+    names = ("probetool, 8-bit frame", "probetool, HDR (as after merge)")
+    sharp = [case(0.0, 60.0)] * 10
+    blurred = [case(1.5, 60.0)] * 4 + [case(1.5, 300.0)] * 2
+    good, bad = (0.1, 0.1, 0.3), (3.0, 2.0, 0.3)
+    groups = [(sharp, {n: [good] * 10 for n in names}),
+              (blurred, {n: [bad] * 4 + [good] * 2 for n in names})]
+    lines = _conditions_table(groups, names)
+    rows = {tuple(c.strip() for c in line.strip("|").split("|")[:2]): line for line in lines[2:]}
+    assert len(rows) == 2 * 5  # blur 0, blur 1.5, its two radius halves, all — per encoding
+    assert rows["HDR (as after merge)", "blur 0 px (10)"].endswith("| 0 | 0 | 4 of 4 |")
+    assert rows["HDR (as after merge)", "blur 1.5 px, r < 150 px (4)"].endswith("| 4 | 4 | 0 of 4 |")
+    assert rows["8-bit frame", "blur 1.5 px, r ≥ 150 px (2)"].endswith("| 0 | 0 | 4 of 4 |")
+    assert rows["8-bit frame", "all (16)"].endswith("| 4 | 4 | 2 of 4 |")  # medians in, p95s out
+    assert np.isfinite(float(rows["8-bit frame", "all (16)"].split("|")[3]))

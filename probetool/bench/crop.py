@@ -157,6 +157,7 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
             except ProbeError:  # a miss counts as a miss, not a crash of the benchmark
                 found = None
             rows[name].append(_errors(found, cx, cy, r, time.perf_counter() - t0))
+            case.setdefault("found", {})[encoding, step_model] = found
         if len(names) > 2:
             t1 = time.perf_counter()
             frame = cap["frame"]
@@ -333,6 +334,39 @@ def _table(rows: dict) -> tuple[list[str], dict]:
     return lines, summary
 
 
+TARGETS = (0.25, 1.0, 0.2, 0.5)
+"""The issue's targets: centre error (px) at the median and p95, radius error (%) at the median and p95."""
+
+
+def _conditions_table(groups: list[tuple[list[dict], dict]], names: tuple[str, str]) -> list[str]:
+    """The probetool rows of every detection set pooled, then split by defocus blur and, at the largest
+    blur, by ball radius: where the targets are met and where not."""
+    pooled = {n: [] for n in names}
+    blur, radius = [], []
+    for cases, rows in groups:
+        for n in names:
+            pooled[n] += rows[n]
+        blur += [c["blur"] for c in cases]
+        radius += [c["capture"]["truth"][2] for c in cases]
+    blur, radius = np.asarray(blur), np.asarray(radius)
+    top = blur.max()
+    splits = [(f"blur {b:g} px", blur == b) for b in np.unique(blur)]
+    splits += [(f"blur {top:g} px, r < 150 px", (blur == top) & (radius < 150)),
+               (f"blur {top:g} px, r ≥ 150 px", (blur == top) & (radius >= 150)), ("all", np.ones_like(blur, bool))]
+    lines = ["| frames | captures | centre err median (px) | p95 (px) | radius err median (%) | p95 (%) | "
+             "over 1 px | over 0.5 % | targets met |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for n in names:
+        arr = np.asarray(pooled[n])
+        for label, sel in splits:
+            ce, re = arr[sel, 0], arr[sel, 1]
+            stats = (*_stats(ce), *_stats(re))
+            met = sum(v <= t for v, t in zip(stats, TARGETS))
+            lines.append(f"| {n.removeprefix('probetool, ')} | {label} ({sel.sum()}) | {stats[0]:.3f} | {stats[1]:.3f} | "
+                         f"{stats[2]:.3f} | {stats[3]:.3f} | {np.count_nonzero(ce > 1.0)} | "
+                         f"{np.count_nonzero(re > 0.5)} | {met} of 4 |")
+    return lines
+
+
 def _errors(found, cx: float, cy: float, r: float, seconds: float) -> tuple[float, float, float]:
     if found is None:
         return np.inf, np.inf, seconds
@@ -388,6 +422,10 @@ def run(quick: bool, out_dir: Path) -> str:
               "(last two rows):", ""]
     lines += persp_table
     lines += ["", _photometric_text(persp_rows["probetool, HDR (as after merge)"], photo_rows, photo_counts, persp_cases)]
+    total = len(cases) + len(size_cases) + len(persp_cases)
+    lines += ["", f"All {total} captures of the three sets above by condition (blur as rendered, before the pixel "
+              "footprint; the last column counts the four targets met).", ""]
+    lines += _conditions_table([(cases, rows), (size_cases, size_rows), (persp_cases, persp_rows)], names[:2])
     ratio = summary[names[0]][2] / max(summary[names[2]][2], 1e-9)
     lines += ["", f"Speed ratio probetool / OpenCV Hough (median time, same run): {ratio:.2f}×. "
               "Targets: centre ≤ 0.25 px and radius ≤ 0.2 % at the median, ≤ 1 px / 0.5 % at p95.", ""]
@@ -454,6 +492,10 @@ def _stability(cases: list[dict], copies: int = 2, relative: float = 1e-6) -> di
         rng = np.random.default_rng(k)
         centres = []
         for c in range(copies + 1):
+            if c == 0 and ("linear", True) in case.get("found", {}):  # detected unperturbed already
+                found = case["found"]["linear", True]
+                centres.append(found[:2] if found is not None else (np.inf, np.inf))
+                continue
             image = hdr if c == 0 else (hdr * (1.0 + relative * rng.standard_normal(hdr.shape))).astype(np.float32)
             try:
                 circle = ball_detect.detect_ball(image).circle
