@@ -67,7 +67,7 @@ On 8-bit frames of a dark ball against a background clipped nearly all round, th
 points lie where the log-luminance is steepest, toward the dark side by more than the ±1 px
 in which they are re-located on linear luminance (1.3–2.3 px inside on balls of r ≈ 50 px),
 and few profiles keep unclipped background for the rim-step model (26–83 of about 200), so
-σ comes out at its floor (0.5–0.6 px for a 1.5 px blur) and the rim ends 0.6–1.3 px inside.
+σ comes out at its floor (0.5–0.6 px for a 1.5 px blur) and the rim ends 0.2–1.6 px inside.
 Merging the brackets first (HDR) removes both the clipping and this bias.
 
 Three of the four orthographic HDR benchmark captures with a centre error above 1 px are
@@ -1116,8 +1116,9 @@ RIM_SELECT_GRID_PX = 0.1
 RIM_LINE = True
 """Tie every profile's rim value to its background by one line for the whole ball,
 rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
-Linear (HDR) pixels only: on 8-bit display frames, clipped and quantised, it did not help
-(benchmark, 2026-12)."""
+On 8-bit display frames too (98 benchmark frames: centre error median / p95 0.29 / 1.92 →
+0.24 / 1.73 px, radius 0.24 / 1.24 → 0.19 / 1.23 %, benchmark 2026-12); fitting the line
+through the profiles without clipped samples only changed little more (16 better, 10 worse)."""
 
 STEP_INSIDE = (0.5, 0.5)
 """The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
@@ -1388,16 +1389,17 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
     profiles on the new circle with a narrower search (``reach``, ± pixels, starts at
     max(1.5, 1.5σ) unless given). ``sigma`` (the rim's blur) is
     estimated by :func:`estimate_rim_blur` when not given. With ``rim_line`` (default:
-    ``RIM_LINE`` for linear pixels) each pass first fits free steps, takes the ball's rim line
-    through them (:func:`fit_rim_line`) and locates the rim on every profile with it.
+    ``RIM_LINE``) each pass first fits free steps, takes the ball's rim line through them
+    (:func:`fit_rim_line`) and locates the rim on every profile with it.
 
     ``grid_px`` is the spacing of the rim-position grid of :func:`fit_blurred_steps`.
 
-    Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms, reach).
+    Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms, reach and
+    the rim line (α, g₀) of the last pass, None without one).
     """
     pixels = _as_float(pixels)
     if rim_line is None:
-        rim_line = RIM_LINE and encoding == "linear"
+        rim_line = RIM_LINE
     if sigma is None:
         sigma = estimate_rim_blur(pixels, start, encoding)
     circle = start
@@ -1405,6 +1407,7 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
     pts = np.zeros((0, 2))
     inl = np.zeros(0, bool)
     rms = float("inf")
+    line = None
     for _ in range(passes):
         n_angles = int(np.clip(2.0 * np.pi * circle.r / 1.5, 90, STEP_MAX_PROFILES))
         prof, w, t, angles = _step_profiles(pixels, circle, n_angles, reach + STEP_INSIDE[0] + STEP_INSIDE[1] * sigma,
@@ -1433,7 +1436,7 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
         rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("inf")
         reach = max(1.0, min(reach, 4.0 * rms + 0.5))
     return circle, pts, inl, {"rim_sigma_px": float(sigma), "rim_profiles": int(len(pts)), "rim_rms_px": rms,
-                              "rim_reach_px": float(reach)}
+                              "rim_reach_px": float(reach), "rim_line": line}
 
 
 def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "linear") -> Detection:
@@ -1459,7 +1462,7 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
         sigma = estimate_rim_blur(_as_float(pixels), c, encoding)
     except ProcessingError:
         return detection
-    rim_line = RIM_LINE and encoding == "linear"
+    rim_line = RIM_LINE
     fits = []
     select = RIM_SELECT_PASSES if len(RIM_STARTS) > 1 else STEP_PASSES
     for grow in RIM_STARTS:

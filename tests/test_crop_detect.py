@@ -602,6 +602,35 @@ def test_rim_line_resolves_the_step_against_a_steep_reflection():
     assert np.allclose(line["delta"], -0.35 * line["level"], rtol=1e-9, atol=1e-12)
 
 
+def test_rim_line_on_8bit_frames_whose_background_is_clipped_on_one_side():
+    """An 8-bit frame (blur 1 px, 1 % noise) of a ball (r 90 px) whose background is a clipped
+    white wall on the left half and dark texture on the right, refined from 0.6 px off: the rim
+    line, now used on display frames too, puts the radius within 0.8 px on every seed and closer
+    than free steps per profile (measured |dr| 0.04–0.74 against 0.82–1.07 px), and the centre
+    closer at the median (0.60 against 0.76 px)."""
+    import cv2
+
+    from probetool.color import srgb_encode
+
+    w, h, r, cx, cy = 360, 300, 90.0, 181.3, 148.6
+    start = bd.Circle(cx + 0.3, cy - 0.2, r - 0.5)
+    errors = {True: [], False: []}
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        bg = smooth_noise(h, w, rng) * 0.6 + 0.1
+        bg[:, :int(cx)] = 4.0
+        img = cv2.GaussianBlur(render_ortho_ball(w, h, cx, cy, r, background=bg, ss=4), (0, 0), 1.0)
+        img = img * (1 + 0.01 * rng.standard_normal(img.shape)).astype(np.float32)
+        frame = (np.rint(srgb_encode(np.clip(img, 0, 1)) * 255) / 255).astype(np.float32)
+        for line in (True, False):
+            c, _, _, facts = bd.refine_rim_step(frame, start, encoding="display", rim_line=None if line else False)
+            assert (facts["rim_line"] is not None) == line
+            errors[line].append((abs(c.r - r), np.hypot(c.cx - cx, c.cy - cy)))
+    with_line, free = np.array(errors[True]), np.array(errors[False])
+    assert np.all(with_line[:, 0] < 0.8) and np.all(with_line[:, 0] < free[:, 0]), (with_line, free)
+    assert np.median(with_line[:, 1]) < np.median(free[:, 1]), (with_line, free)
+
+
 def test_edge_profiles_that_leave_the_frame_are_searched_inside_it():
     """A ball 3 px from the bottom edge, searched ±20 px: the profiles pointing at the edge leave
     the frame, yet they still give their rim point (to 0.3 px), so the arc near the border
