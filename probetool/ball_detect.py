@@ -1116,9 +1116,10 @@ RIM_SELECT_GRID_PX = 0.1
 RIM_LINE = True
 """Tie every profile's rim value to its background by one line for the whole ball,
 rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
-On 8-bit display frames too (98 benchmark frames: centre error median / p95 0.29 / 1.92 →
-0.24 / 1.73 px, radius 0.24 / 1.24 → 0.19 / 1.23 %, benchmark 2026-12); fitting the line
-through the profiles without clipped samples only changed little more (16 better, 10 worse)."""
+Used on 8-bit display frames too: over the 98 benchmark frames the centre error went from
+0.29 / 1.92 to 0.24 / 1.73 px (median / p95) and the radius error from 0.24 / 1.24 to
+0.19 / 1.23 %, for 20–30 % more detection time (benchmark, 2026-12). Fitting the line
+through unclipped profiles only was tried and left out (16 frames better, 10 worse)."""
 
 STEP_INSIDE = (0.5, 0.5)
 """The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
