@@ -1118,8 +1118,9 @@ RIM_LINE = True
 rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
 Used on 8-bit display frames too: over the 98 benchmark frames the centre error went from
 0.29 / 1.92 to 0.24 / 1.73 px (median / p95) and the radius error from 0.24 / 1.24 to
-0.19 / 1.23 %, for 20–30 % more detection time (benchmark, 2026-12). Fitting the line
-through unclipped profiles only was tried and left out (16 frames better, 10 worse)."""
+0.19 / 1.23 %, for 20–30 % more detection time (benchmark, 2026-12), about half of which
+:func:`apply_rim_step` wins back. Fitting the line through unclipped profiles only was
+tried and left out (16 frames better, 10 worse)."""
 
 STEP_INSIDE = (0.5, 0.5)
 """The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
@@ -1451,9 +1452,13 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     needs less than finishing), the fit whose edge points agree best with their circle
     (least residual RMS, among fits that keep at least ``RIM_MIN_SUPPORT`` of the
     best-supported fit's inlier profiles) wins — profiles converge on one circle only at the
-    rim itself — and alone runs the remaining passes. The edge-point circle is kept when the
-    step model cannot be fitted (too few unclipped, contrasted profiles) or moves it by more
-    than max(2 px, 1 % r) beyond the largest start.
+    rim itself — and alone runs the remaining passes. On display frames the passes that choose
+    fit free steps and only the remaining passes the rim line (``RIM_LINE``): as good (98
+    benchmark frames: centre p95 1.73 → 1.64 px, radius p95 1.23 → 1.11 %, medians 0.01 px
+    and 0.01 % worse) for about 20 % less time in this stage; on linear (HDR) pixels choosing
+    that way was worse (orthographic set: centre 0.16 / 1.63 → 0.21 / 1.79 px). The edge-point
+    circle is kept when the step model cannot be fitted (too few unclipped, contrasted
+    profiles) or moves it by more than max(2 px, 1 % r) beyond the largest start.
     """
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
@@ -1469,7 +1474,7 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     for grow in RIM_STARTS:
         try:
             fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
-                                        rim_line=rim_line, passes=select,
+                                        rim_line=rim_line and (encoding == "linear" or select == STEP_PASSES), passes=select,
                                         grid_px=RIM_SELECT_GRID_PX if len(RIM_STARTS) > 1 else STEP_GRID_PX))
         except ProcessingError:
             continue
