@@ -1471,10 +1471,11 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     rim_line = RIM_LINE
     fits = []
     select = RIM_SELECT_PASSES if len(RIM_STARTS) > 1 else STEP_PASSES
+    choose_line = rim_line and (encoding == "linear" or select == STEP_PASSES)
     for grow in RIM_STARTS:
         try:
             fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
-                                        rim_line=rim_line and (encoding == "linear" or select == STEP_PASSES), passes=select,
+                                        rim_line=choose_line, passes=select,
                                         grid_px=RIM_SELECT_GRID_PX if len(RIM_STARTS) > 1 else STEP_GRID_PX))
         except ProcessingError:
             continue
