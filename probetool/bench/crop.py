@@ -140,7 +140,9 @@ ABLATION = ("edge points only (no rim-step model), 8-bit", "edge points only (no
 
 def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str, ...] = ABLATION) -> dict:
     """Errors per method: ``names`` = (8-bit, HDR[, peer]); ``ablation`` the same detector
-    without the final blurred-step rim model (the previous method), side by side."""
+    without the final blurred-step rim model (the previous method), side by side. Each
+    detection is also kept in ``case["found"][encoding, step_model]`` (the sensitivity row
+    reuses the unperturbed HDR ones)."""
     from probetool import ball_detect
 
     rows = {n: [] for n in (*names[:2], *ablation, *names[2:])}
