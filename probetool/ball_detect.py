@@ -1468,10 +1468,9 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
         sigma = estimate_rim_blur(_as_float(pixels), c, encoding)
     except ProcessingError:
         return detection
-    rim_line = RIM_LINE
     fits = []
     select = RIM_SELECT_PASSES if len(RIM_STARTS) > 1 else STEP_PASSES
-    choose_line = rim_line and (encoding == "linear" or select == STEP_PASSES)
+    choose_line = RIM_LINE and (encoding == "linear" or select == STEP_PASSES)
     for grow in RIM_STARTS:
         try:
             fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
@@ -1489,7 +1488,7 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
                                   key=lambda f: f[3]["rim_rms_px"])
     if select < STEP_PASSES:
         try:
-            circle, pts, inl, facts = refine_rim_step(pixels, circle, encoding=encoding, sigma=sigma, rim_line=rim_line,
+            circle, pts, inl, facts = refine_rim_step(pixels, circle, encoding=encoding, sigma=sigma, rim_line=RIM_LINE,
                                                       passes=STEP_PASSES - select, reach=facts["rim_reach_px"])
         except ProcessingError:
             pass

@@ -430,7 +430,8 @@ def run(quick: bool, out_dir: Path) -> str:
     lines += _conditions_table([(cases, rows), (size_cases, size_rows), (persp_cases, persp_rows)], names[:2])
     ratio = summary[names[0]][2] / max(summary[names[2]][2], 1e-9)
     lines += ["", f"Speed ratio probetool / OpenCV Hough (median time, same run): {ratio:.2f}×. "
-              "Targets: centre ≤ 0.25 px and radius ≤ 0.2 % at the median, ≤ 1 px / 0.5 % at p95.", ""]
+              f"Targets: centre ≤ {TARGETS[0]:g} px and radius ≤ {TARGETS[2]:g} % at the median, "
+              f"≤ {TARGETS[1]:g} px / {TARGETS[3]:g} % at p95.", ""]
     lines += ["Where the inward radius bias comes from (pixel convention, pure-step bias, and the rim seen "
               "from the exact circle):", ""] + check + [
               "", "The pixel convention is shared (edge points land on the truth of a pure step). On the textured "
