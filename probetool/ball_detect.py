@@ -31,7 +31,11 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    geometric circle fit, re-centred profiles,
    repeat. Maximum-gradient edges (step 2) sit 0.3–0.5 px inside the rim on average,
    because just inside it the reflection is compressed into rings parallel to the rim,
-   often stronger edges than the rim itself.
+   often stronger edges than the rim itself. A winner with fewer than 80 % inliers is also
+   refitted with an edge search that reaches further toward each edge's brighter side (a
+   defocused ball before a far brighter window, whose log-domain edges lie pixels inside
+   the rim), and that fit replaces it when its rim-step model holds clearly more profiles
+   (:func:`_rim_step_or_bright_side`).
 5. **Confidence** ∈ [0, 1]: inlier fraction of the edge points (|residual| ≤ 1 px +
    0.5 % r) × a contrast factor (median edge step in log units)
    × an interior-structure factor (a ball mirrors a whole environment, so its interior
@@ -93,6 +97,7 @@ and x to the right, y down, so pixel (row i, column j) has its centre at (j + ½
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -119,6 +124,13 @@ LIN_SIGMA_PX = 0.0
 
 LIN_WINDOW_PX = 1.0
 """Half-width (pixels) around the log-domain peak searched on the linear profile."""
+
+BRIGHT_REACH_PER_LOG = 0.8
+"""With ``bright_reach`` (see :func:`edge_candidates`): pixels the linear search extends toward
+an edge's brighter side per log unit of its step."""
+
+BRIGHT_REACH_PX = 6.0
+"""With ``bright_reach``: the most the linear search extends toward the brighter side (pixels)."""
 
 CONTRAST_FULL = 0.43
 """Median rim step (log units of linear luminance) from which the contrast factor of the
@@ -415,7 +427,8 @@ def _profile_samples(pixels: np.ndarray, circle: Circle, half_width: float, n_an
 
 
 def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_angles: int, floor: float,
-                    step: float = 0.5, per_profile: int = 4, polarity: int = 0, strict_peaks: bool = False) -> dict:
+                    step: float = 0.5, per_profile: int = 4, polarity: int = 0, strict_peaks: bool = False,
+                    bright_reach: bool = False) -> dict:
     """Sub-pixel edge candidates on radial profiles through ``circle``'s rim.
 
     On each profile, candidates are the strongest local maxima (up to ``per_profile``, at
@@ -430,6 +443,12 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     are never candidates; ``strict_peaks`` also keeps their neighbours from being one merely
     because the window ends there (by default a derivative that falls from the window's
     start has a peak at its third sample).
+
+    ``bright_reach``: the linear search also extends toward each candidate's brighter side,
+    by ``BRIGHT_REACH_PER_LOG`` px per log unit of its step (at most ``BRIGHT_REACH_PX``, and at
+    most halfway to the next log-domain edge). Under defocus the steepest point of log(mix) of a
+    step of contrast e^h lies about 0.38·h·σ toward its dark side (σ the blur: 1.5 σ at h = 4),
+    beyond ±LIN_WINDOW_PX when a ball stands in front of a window.
 
     Returns ``radius`` (K×M, NaN where absent), ``strength`` (K×M, log units per pixel),
     ``step`` (K×M, log-luminance outside minus inside over ±3 px), ``local_step`` (the same
@@ -473,9 +492,21 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     lin_mag = np.abs(lin_signed) if polarity == 0 else np.maximum(polarity * lin_signed, 0.0)
     lin_mag[:, :1] = lin_mag[:, -1:] = 0.0
     near = max(1, int(round(LIN_WINDOW_PX / step)))
-    offsets = np.arange(-near, near + 1)
+    far = max(near, int(round(BRIGHT_REACH_PX / step))) if bright_reach else near
+    offsets = np.arange(-far, far + 1)
     idx = np.clip(order[..., None] + offsets, 0, radii.size - 1)  # K×M×W
     win = lin_mag[rows[..., None], idx]
+    span = max(2, int(round(3.0 / step)))  # the ±3 px over which a candidate's log step is measured
+    if far > near:
+        contrast = np.abs(prof[rows, np.clip(order + span, 0, radii.size - 1)]
+                          - prof[rows, np.clip(order - span, 0, radii.size - 1)])
+        own = np.minimum(far, near + np.round(BRIGHT_REACH_PER_LOG * contrast / step).astype(int))
+        previous, following = _neighbouring_edges(peak, order)
+        outward = signed[rows, order] > 0  # brighter outside
+        up = np.where(outward, np.minimum(own, (following - order) // 2), near)
+        down = np.where(outward, near, np.minimum(own, (order - previous) // 2))
+        allowed = ((offsets <= np.maximum(up, near)[..., None]) & (offsets >= -np.maximum(down, near)[..., None]))
+        win = np.where(allowed, win, -1.0)
     k = np.clip(np.take_along_axis(idx, np.argmax(win, axis=2)[..., None], axis=2)[..., 0], 1, radii.size - 2)
     # Centroid of the derivative above half its peak, within ±1 px: bilinear samples of a
     # box-filtered step have a flat-topped derivative, whose first maximum (or a parabola
@@ -485,7 +516,6 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     peak_val = lin_mag[rows, k][..., None]
     wts = np.maximum(vals - 0.5 * peak_val, 0.0)
     r_edge = np.sum(wts * radii[cwin], axis=2) / np.maximum(np.sum(wts, axis=2), 1e-30)
-    span = max(2, int(round(3.0 / step)))
     lo = np.clip(k - span, 0, radii.size - 1)
     hi = np.clip(k + span, 0, radii.size - 1)
     step_height = prof[rows, hi] - prof[rows, lo]
@@ -494,18 +524,27 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
             "angles": angles[keep], "in_frame": int(whole.sum()), "total": n_angles, "circle": circle}
 
 
-def _local_steps(prof: np.ndarray, peak: np.ndarray, order: np.ndarray, span: int) -> np.ndarray:
-    """Log step across each candidate (K×M columns ``order`` of profiles ``prof``), measured
-    from halfway to the previous edge (``peak``) to halfway to the next, at most ``span``
-    samples each side: the two edges of a ring a few pixels wide (a thin bright band
-    reflected at the rim) each get their own step instead of cancelling in a fixed window."""
-    k, s = prof.shape
+def _neighbouring_edges(peak: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sample index of the edge (``peak``, K×S) before and after each candidate (K×M columns
+    ``order``): −S and 2S where there is none."""
+    k, s = peak.shape
     cols = np.arange(s)
     last = np.maximum.accumulate(np.where(peak, cols, -s), axis=1)  # last edge at or before
     first = np.minimum.accumulate(np.where(peak, cols, 2 * s)[:, ::-1], axis=1)[:, ::-1]  # first at or after
     rows = np.arange(k)[:, None]
     before = np.concatenate([np.full((k, 1), -s), last[:, :-1]], axis=1)[rows, order]
     after = np.concatenate([first[:, 1:], np.full((k, 1), 2 * s)], axis=1)[rows, order]
+    return before, after
+
+
+def _local_steps(prof: np.ndarray, peak: np.ndarray, order: np.ndarray, span: int) -> np.ndarray:
+    """Log step across each candidate (K×M columns ``order`` of profiles ``prof``), measured
+    from halfway to the previous edge (``peak``) to halfway to the next, at most ``span``
+    samples each side: the two edges of a ring a few pixels wide (a thin bright band
+    reflected at the rim) each get their own step instead of cancelling in a fixed window."""
+    s = prof.shape[1]
+    rows = np.arange(prof.shape[0])[:, None]
+    before, after = _neighbouring_edges(peak, order)
     lo = np.clip(np.maximum(order - span, (order + before) // 2), 0, s - 1)
     hi = np.clip(np.minimum(order + span, (order + after + 1) // 2), 0, s - 1)
     return prof[rows, hi] - prof[rows, lo]
@@ -621,7 +660,7 @@ def refine_circle(pixels: np.ndarray, start: Circle, *, floor: float | None = No
                   log_small: np.ndarray | None = None, scale: float | None = None,
                   search: float | None = None, passes: int = 3, encoding: str = "linear",
                   step_model: bool = True, origin: tuple[float, float] = (0.0, 0.0),
-                  strict_peaks: bool = False) -> Detection:
+                  strict_peaks: bool = False, bright_reach: bool = False) -> Detection:
     """Sub-pixel refinement of a rough circle and its confidence score (see module docstring).
 
     ``search`` is the initial half-width (pixels) of the radial window around the rim
@@ -629,8 +668,8 @@ def refine_circle(pixels: np.ndarray, start: Circle, *, floor: float | None = No
     With ``step_model`` the circle is then refined by :func:`apply_rim_step` (``encoding``:
     "linear" radiance, or "display" sRGB values of an LDR frame). ``origin`` is where
     ``pixels``' top-left corner lies in the frame ``log_small`` was made from (``pixels`` may
-    be a region of the frame, see :func:`luminance_region`). ``strict_peaks``: see
-    :func:`edge_candidates`.
+    be a region of the frame, see :func:`luminance_region`). ``strict_peaks`` and
+    ``bright_reach``: see :func:`edge_candidates`.
     """
     pixels = _as_float(pixels)
     if floor is None:
@@ -641,7 +680,8 @@ def refine_circle(pixels: np.ndarray, start: Circle, *, floor: float | None = No
     polarity = 0
     for p in range(passes):
         n_angles = int(np.clip(2.0 * np.pi * circle.r / 1.5, 90, 1440))
-        e = edge_candidates(pixels, circle, half, n_angles, floor, polarity=polarity, strict_peaks=strict_peaks)
+        e = edge_candidates(pixels, circle, half, n_angles, floor, polarity=polarity, strict_peaks=strict_peaks,
+                            bright_reach=bright_reach)
         tol = 1.0 + 0.005 * circle.r
         if p == 0 or not OUTERMOST:
             pts, which = select_edges(e, circle, tol=max(0.75, 0.003 * circle.r), hypotheses=1000 if p == 0 else 0)
@@ -825,6 +865,44 @@ def _outer_circle(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
     return fit
 
 
+BRIGHT_SUPPORT = 1.2
+"""The bright-side alternative of :func:`_rim_step_or_bright_side` wins with at least this many
+times the rim-step inlier profiles of the fit it competes with."""
+
+BRIGHT_RMS_SLACK = 1.1
+"""… and a rim-step residual RMS at most this many times that fit's."""
+
+
+def _rim_step_or_bright_side(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
+    """``fit`` refined by :func:`apply_rim_step`, or, for a weak fit (inliers fewer than
+    RESTART_BELOW), the same from its edge search redone with ``bright_reach`` (see
+    :func:`edge_candidates`) when that ends on clearly more rim profiles (``BRIGHT_SUPPORT``,
+    ``BRIGHT_RMS_SLACK``).
+
+    A ball in front of a far brighter background under defocus: on that side every log-domain
+    edge lies pixels inside the rim, too far for the ±1 px linear search, and the circle fit
+    trades that side against edges outside the ball on the other, a fit that the rim-step
+    model, which converges only within about a pixel, cannot undo. The wider reach is not
+    better in general (used on every HDR benchmark frame: centre error median 0.17 → 0.20 px,
+    p95 1.05 → 1.14 px), so it is tried only on weak fits and judged by the rim-step model. The confidence stays ``fit``'s: the same candidate's score."""
+    refined = apply_rim_step(pixels, copy.copy(fit), kwargs["encoding"])
+    if fit.inlier_fraction >= RESTART_BELOW:
+        return refined
+    c = fit.circle
+    try:
+        other = refine_circle(pixels, c, search=max(3.0, 0.06 * c.r), step_model=False, bright_reach=True, **kwargs)
+    except ProcessingError:
+        return refined
+    if np.hypot(other.circle.cx - c.cx, other.circle.cy - c.cy) <= 0.5:
+        return refined
+    other = apply_rim_step(pixels, other, kwargs["encoding"])
+    if (np.count_nonzero(other.inliers) >= BRIGHT_SUPPORT * np.count_nonzero(refined.inliers)
+            and other.residual_rms <= BRIGHT_RMS_SLACK * refined.residual_rms):
+        other.confidence = fit.confidence
+        return other
+    return refined
+
+
 def luminance_region(pixels: np.ndarray, circle: Circle, margin: float = 0.3) -> tuple[np.ndarray, int, int]:
     """Luminance of the part of the frame within (1 + ``margin``)·r + 8 px of ``circle``, and the
     region's top-left corner (x0, y0): the full-resolution stages read only this, converted to
@@ -984,7 +1062,8 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
     best = distinct[0]
     if step_model:
         x0, y0 = region[1], region[2]
-        best = _shifted(apply_rim_step(region[0], _shifted(best, -x0, -y0), encoding), x0, y0)
+        best = _shifted(_rim_step_or_bright_side(region[0], _shifted(best, -x0, -y0), floor=floor, log_small=log_small,
+                                                 scale=scale, encoding=encoding, origin=(x0, y0)), x0, y0)
     elapsed = time.perf_counter() - start_time
     best.candidates = distinct[1:]
     best.seconds = elapsed

@@ -413,6 +413,52 @@ def test_a_weak_fit_far_off_the_ball_is_restarted_from_wider_shifts(monkeypatch)
     assert np.hypot(narrow.circle.cx - cx, narrow.circle.cy - cy) > 5.0
 
 
+def test_bright_reach_finds_a_blurred_high_contrast_rim_on_linear_luminance():
+    """A dark disc (r 120 px) in front of a background 100× brighter, blurred by σ = 1.5 px:
+    the steepest log-luminance point lies toward the dark side, beyond the ±1 px linear
+    search (its edge points end 1.07 px inside, measured); reaching toward the bright side
+    (``bright_reach``) puts them on the rim (0.01 px, measured). Tolerances: 0.8 and 0.1 px."""
+    import cv2
+
+    w, h, cx, cy, r = 400, 360, 200.3, 180.6, 120.2
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    offsets = (np.arange(4) + 0.5) / 4 - 0.5
+    cover = np.mean([np.hypot(xx + ox - cx, yy + oy - cy) < r for oy in offsets for ox in offsets], axis=0)
+    img = cv2.GaussianBlur((0.03 * cover + 3.0 * (1.0 - cover)).astype(np.float32), (0, 0), 1.5)
+    start = bd.Circle(cx + 0.7, cy - 0.4, r - 1.5)
+
+    def rim_residual(bright_reach):
+        e = bd.edge_candidates(img, start, 12.0, 180, 1e-4, bright_reach=bright_reach)
+        radius = e["radius"][np.arange(180), np.argmax(e["strength"], axis=1)]
+        x, y = start.cx + radius * np.cos(e["angles"]), start.cy + radius * np.sin(e["angles"])
+        return float(np.median(np.hypot(x - cx, y - cy) - r))
+
+    assert rim_residual(False) < -0.8
+    assert abs(rim_residual(True)) < 0.1
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_a_ball_before_a_bright_window_is_refitted_with_the_bright_reach(seed, monkeypatch):
+    """The ``ortho`` benchmark capture that ended 7.4 px off: r 141 px, 1.5 px defocus, in a
+    real interior whose window behind the ball is 12× brighter than its rim, and a dark
+    curtain on the other side. The edge fit ends about 5 px off, and the rim-step model from
+    there 7 px off; the edge search redone with the bright reach ends on far more rim-step
+    inlier profiles (333 against 205 on the benchmark capture) and within 0.5 px (measured 0.34 and 0.47 px off, radius +0.75 and +1.29 px, for
+    seeds 0 and 2). Tolerances: 1 px and 1 % of r, and more than 5 px without the alternative."""
+    from probetool.bench import crop as bench_crop
+
+    if not bench_crop._data_root().exists():
+        pytest.skip("shared test data (lat-long environments) not found")
+    env = dict(bench_crop.environments())["interior"]
+    cap = bench_crop.make_capture(env, np.random.default_rng(seed), radius=140.66, centre=(592.73, 594.88), blur_px=1.5)
+    cx, cy, r = cap["truth"]
+    d = bd.detect_ball(cap["hdr"])
+    assert np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 1.0 and abs(d.circle.r - r) < 0.01 * r, d.circle
+    monkeypatch.setattr(bd, "BRIGHT_SUPPORT", np.inf)
+    d = bd.detect_ball(cap["hdr"])
+    assert np.hypot(d.circle.cx - cx, d.circle.cy - cy) > 5.0
+
+
 def _rim_band_environment(width_px: float, r: float, band: float, room: float):
     """An environment whose reflection fills the outermost ``width_px`` of an orthographic ball of
     radius r with a flat grey ``band`` (the directions within acos(1 − 4w/r) of −Z), and the
