@@ -1168,7 +1168,19 @@ BLUR_GRID_PX = 0.05
 """Grid of rim positions in the blur estimate (a coarser 0.1 px grid changes σ enough to move the rim)."""
 
 BLUR_QUANTILE = 0.25
-"""The rim's σ is this quantile of the per-profile widths (see :func:`estimate_rim_blur`)."""
+"""The rim's σ is this quantile of the per-profile widths (see :func:`estimate_rim_blur`)…"""
+
+BLUR_SHARP_BELOW = 1.2
+"""… or, on a display-encoded frame whose median per-profile width is below this (pixels: a
+sharp rim), …"""
+
+BLUR_SHARP_QUANTILE = 0.15
+"""… this lower quantile: on a sharp rim the widening by reflected detail is large against σ.
+Over the 98 benchmark frames (8-bit) the radius error improved on 26 captures and got worse on
+4, centre error 0.26 / 1.64 → 0.21 / 1.56 px, radius error 0.19 / 1.11 → 0.11 / 1.11 %
+(median / p95); blurred rims (median width 1.2 px or more) are unchanged. On linear (HDR)
+frames the radius improved too (18 better, 6 worse) but centres did not: the nine small
+captures of the tests went from 0.12 to 0.26 px at the median (benchmark, 2026-12)."""
 
 BLUR_WINDOW = (-0.5, 6.0)
 """Common window (t − t₀, pixels) on which the candidate blur widths are compared."""
@@ -1392,6 +1404,10 @@ def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linea
     sharpen it, so the median over profiles overstates the blur — and the rim's fitted
     position moves inward by one (noisy) to four (noise-free) pixels per pixel of excess σ.
     On a noise-free pure step the quantile can fall below the true width (outward bias).
+    On a sharp rim of a display-encoded frame (median width below ``BLUR_SHARP_BELOW``) the
+    lower ``BLUR_SHARP_QUANTILE`` is taken: on sharp rims the quarter quantile overstates σ
+    (HDR benchmark captures at 0.7 px defocus: 0.94 against the 0.77 px that puts the rim on
+    the truth, at the median).
     """
     p, w, t, _ = _step_profiles(pixels, circle, n_angles, 2.0, 8.0, encoding)
     sigmas = np.asarray(STEP_SIGMAS, float)
@@ -1415,7 +1431,8 @@ def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linea
     frac = np.clip(frac, -1.0, 1.0)
     step = np.where(frac >= 0, x[np.minimum(jj + 1, sigmas.size - 1)] - x[jj], x[jj] - x[jj - 1])
     own = np.exp(x[j] + frac * step)
-    return float(np.quantile(own, BLUR_QUANTILE))
+    sharp = encoding == "display" and float(np.median(own)) < BLUR_SHARP_BELOW
+    return float(np.quantile(own, BLUR_SHARP_QUANTILE if sharp else BLUR_QUANTILE))
 
 
 def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) -> tuple[float, float] | None:

@@ -288,7 +288,7 @@ def test_rim_step_model_on_synth_captures():
 
 def test_display_encoded_frames_and_bad_encoding():
     """The same captures as 8-bit sRGB frames (14–21 % of the pixels clipped), decoded before the
-    step fit with the clipped samples censored. Stated tolerances (measured 0.54 px and 0.31 %;
+    step fit with the clipped samples censored. Stated tolerances (measured 0.23 px and 0.48 %;
     0.57 px and 0.73 % with the blur from the median profile; edge points alone 1.38 px and
     0.59 %): median centre error ≤ 0.7 px and no worse than the edge points alone, median
     radius error ≤ 0.5 %. (Nine small frames: on three other seeds of 12 captures the medians
