@@ -884,7 +884,8 @@ def _rim_step_or_bright_side(pixels: np.ndarray, fit: Detection, **kwargs) -> De
     trades that side against edges outside the ball on the other, a fit that the rim-step
     model, which converges only within about a pixel, cannot undo. The wider reach is not
     better in general (used on every HDR benchmark frame: centre error median 0.17 → 0.20 px,
-    p95 1.05 → 1.14 px), so it is tried only on weak fits and judged by the rim-step model. The confidence stays ``fit``'s: the same candidate's score."""
+    p95 1.05 → 1.14 px), so it is tried only on weak fits and judged by the rim-step model.
+    The confidence stays ``fit``'s: it is the same candidate's score."""
     refined = apply_rim_step(pixels, copy.copy(fit), kwargs["encoding"])
     if fit.inlier_fraction >= RESTART_BELOW:
         return refined

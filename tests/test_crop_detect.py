@@ -443,8 +443,9 @@ def test_a_ball_before_a_bright_window_is_refitted_with_the_bright_reach(seed, m
     real interior whose window behind the ball is 12× brighter than its rim, and a dark
     curtain on the other side. The edge fit ends about 5 px off, and the rim-step model from
     there 7 px off; the edge search redone with the bright reach ends on far more rim-step
-    inlier profiles (333 against 205 on the benchmark capture) and within 0.5 px (measured 0.34 and 0.47 px off, radius +0.75 and +1.29 px, for
-    seeds 0 and 2). Tolerances: 1 px and 1 % of r, and more than 5 px without the alternative."""
+    inlier profiles (333 against 205 on the benchmark capture) and within 0.5 px (measured
+    0.34 and 0.47 px off, radius +0.75 and +1.29 px, for seeds 0 and 2). Tolerances: 1 px and
+    1 % of r, and more than 5 px without the alternative."""
     from probetool.bench import crop as bench_crop
 
     if not bench_crop._data_root().exists():
