@@ -31,11 +31,11 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    geometric circle fit, re-centred profiles,
    repeat. Maximum-gradient edges (step 2) sit 0.3–0.5 px inside the rim on average,
    because just inside it the reflection is compressed into rings parallel to the rim,
-   often stronger edges than the rim itself. A winner with fewer than 80 % inliers is also
-   refitted with an edge search that reaches further toward each edge's brighter side (a
-   defocused ball before a far brighter window, whose log-domain edges lie pixels inside
-   the rim), and that fit replaces it when its rim-step model holds clearly more profiles
-   (:func:`_rim_step_or_bright_side`).
+   often stronger edges than the rim itself. A linear (HDR) winner with fewer than 80 %
+   inliers is also refitted with an edge search that reaches further toward each edge's
+   brighter side (a defocused ball before a far brighter window, whose log-domain edges lie
+   pixels inside the rim), and that fit replaces it when its rim-step model holds clearly
+   more profiles (:func:`_rim_step_or_bright_side`).
 5. **Confidence** ∈ [0, 1]: inlier fraction of the edge points (|residual| ≤ 1 px +
    0.5 % r) × a contrast factor (median edge step in log units)
    × an interior-structure factor (a ball mirrors a whole environment, so its interior
@@ -874,10 +874,10 @@ BRIGHT_RMS_SLACK = 1.1
 
 
 def _rim_step_or_bright_side(pixels: np.ndarray, fit: Detection, **kwargs) -> Detection:
-    """``fit`` refined by :func:`apply_rim_step`, or, for a weak fit (inliers fewer than
-    RESTART_BELOW), the same from its edge search redone with ``bright_reach`` (see
-    :func:`edge_candidates`) when that ends on clearly more rim profiles (``BRIGHT_SUPPORT``,
-    ``BRIGHT_RMS_SLACK``).
+    """``fit`` refined by :func:`apply_rim_step`, or, for a weak fit on linear (HDR) pixels
+    (inliers fewer than RESTART_BELOW), the same from its edge search redone with
+    ``bright_reach`` (see :func:`edge_candidates`) when that ends on clearly more rim profiles
+    (``BRIGHT_SUPPORT``, ``BRIGHT_RMS_SLACK``).
 
     A ball in front of a far brighter background under defocus: on that side every log-domain
     edge lies pixels inside the rim, too far for the ±1 px linear search, and the circle fit
@@ -885,9 +885,11 @@ def _rim_step_or_bright_side(pixels: np.ndarray, fit: Detection, **kwargs) -> De
     model, which converges only within about a pixel, cannot undo. The wider reach is not
     better in general (used on every HDR benchmark frame: centre error median 0.17 → 0.20 px,
     p95 1.05 → 1.14 px), so it is tried only on weak fits and judged by the rim-step model.
-    The confidence stays ``fit``'s: it is the same candidate's score."""
+    The confidence stays ``fit``'s: it is the same candidate's score. Display-encoded frames
+    are left out: their clipping bounds the contrast, no 8-bit benchmark frame took the
+    alternative, and trying it cost 10–24 % of their detection time (benchmark, 2026-12)."""
     refined = apply_rim_step(pixels, copy.copy(fit), kwargs["encoding"])
-    if fit.inlier_fraction >= RESTART_BELOW:
+    if kwargs["encoding"] != "linear" or fit.inlier_fraction >= RESTART_BELOW:
         return refined
     c = fit.circle
     try:
