@@ -886,8 +886,8 @@ def _rim_step_or_bright_side(pixels: np.ndarray, fit: Detection, **kwargs) -> De
     better in general (used on every HDR benchmark frame: centre error median 0.17 → 0.20 px,
     p95 1.05 → 1.14 px), so it is tried only on weak fits and judged by the rim-step model.
     The confidence stays ``fit``'s: it is the same candidate's score. Display-encoded frames
-    are left out: their clipping bounds the contrast, no 8-bit benchmark frame took the
-    alternative, and trying it cost 10–24 % of their detection time (benchmark, 2026-12)."""
+    are left out: their clipping bounds the contrast, and no 8-bit benchmark frame took the
+    alternative (benchmark, 2026-12), so there it would only cost time."""
     refined = apply_rim_step(pixels, copy.copy(fit), kwargs["encoding"])
     if kwargs["encoding"] != "linear" or fit.inlier_fraction >= RESTART_BELOW:
         return refined
