@@ -421,10 +421,9 @@ def test_bright_reach_finds_a_blurred_high_contrast_rim_on_linear_luminance():
     import cv2
 
     w, h, cx, cy, r = 400, 360, 200.3, 180.6, 120.2
-    yy, xx = np.mgrid[0:h, 0:w] + 0.5
-    offsets = (np.arange(4) + 0.5) / 4 - 0.5
-    cover = np.mean([np.hypot(xx + ox - cx, yy + oy - cy) < r for oy in offsets for ox in offsets], axis=0)
-    img = cv2.GaussianBlur((0.03 * cover + 3.0 * (1.0 - cover)).astype(np.float32), (0, 0), 1.5)
+    disc = render_ortho_ball(w, h, cx, cy, r, env=lambda d: np.full(d.shape, 0.03), background=np.full((h, w, 3), 3.0),
+                             reflectance=1.0)
+    img = cv2.GaussianBlur(disc, (0, 0), 1.5)
     start = bd.Circle(cx + 0.7, cy - 0.4, r - 1.5)
 
     def rim_residual(bright_reach):
