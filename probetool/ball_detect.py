@@ -416,9 +416,7 @@ def _profile_samples(pixels: np.ndarray, circle: Circle, half_width: float, n_an
     y1 = int(min(h, np.ceil(ys.max()) + 3))
     if x1 <= x0 or y1 <= y0:
         return np.zeros((n_angles, radii.size)), radii, angles, np.zeros((n_angles, radii.size), bool)
-    roi = pixels[y0:y1, x0:x1]
-    if not roi.flags.c_contiguous:
-        roi = np.ascontiguousarray(roi)
+    roi = pixels[y0:y1, x0:x1]  # a view: OpenCV reads row-strided arrays without a copy
     mx = (xs - 0.5 - x0).astype(np.float32)  # OpenCV puts pixel centres at integers
     my = (ys - 0.5 - y0).astype(np.float32)
     sampled = cv2.remap(roi, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -587,6 +585,36 @@ def outermost_edges(e: dict, min_fraction: float = 0.1, min_step: float = MIN_RI
     return chosen, j
 
 
+def _ransac_support(e: dict, hx: np.ndarray, hy: np.ndarray, hr: np.ndarray, tol: float,
+                    chunk: int = 128) -> np.ndarray:
+    """For each circle (hx, hy, hr), the number of profiles of ``e`` with a candidate within
+    ``tol`` of it (|‖p − c‖ − r| < tol), circles in chunks of ``chunk`` (bounded memory).
+
+    Candidate j of profile k lies at p = s + tₖⱼ·uₖ on the ray from the profiles' centre s
+    along uₖ, so with d = c − s, ‖p − c‖² = tₖⱼ² − 2tₖⱼ·(d·uₖ) + |d|², and the test is
+    exactly |‖p − c‖² − (r² + tol²)| < 2r·tol (r > tol): one product d·uₖ per circle and
+    profile, and no square root, instead of a distance per candidate (3× faster)."""
+    c = e["circle"]
+    t = e["radius"].astype(np.float32)  # K×M, NaN where absent (NaN fails the test)
+    t_sq, t_twice = t * t, 2.0 * t
+    ux, uy = np.cos(e["angles"]).astype(np.float32), np.sin(e["angles"]).astype(np.float32)
+    score = np.empty(hx.size, np.int64)
+    for s0 in range(0, hx.size, chunk):
+        dx, dy, r = ((v[s0:s0 + chunk] - o).astype(np.float32)[:, None] for v, o in ((hx, c.cx), (hy, c.cy), (hr, 0.0)))
+        along = dx * ux + dy * uy  # d·uₖ, circles × profiles
+        middle, half_band = r * r + tol * tol - dx * dx - dy * dy, 2.0 * tol * r
+        close = np.zeros(along.shape, bool)
+        q = np.empty_like(along)
+        for j in range(t.shape[1]):  # in place: the work is memory-bound
+            np.multiply(t_twice[None, :, j], along, out=q)
+            np.subtract(t_sq[None, :, j], q, out=q)
+            q -= middle
+            np.abs(q, out=q)
+            close |= q < half_band
+        score[s0:s0 + chunk] = np.count_nonzero(close, axis=1)
+    return score
+
+
 def select_edges(e: dict, start: Circle, tol: float, hypotheses: int = 1000, seed: int = 0) -> np.ndarray:
     """One edge point per profile (K×2, NaN where none): the candidate nearest to a consensus circle.
 
@@ -610,20 +638,8 @@ def select_edges(e: dict, start: Circle, tol: float, hypotheses: int = 1000, see
         ok = (np.isfinite(hr) & (np.abs(hr - start.r) < 0.3 * start.r)
               & (np.hypot(hx - start.cx, hy - start.cy) < 0.3 * start.r))
         if ok.any():
+            score = _ransac_support(e, hx[ok], hy[ok], hr[ok], tol)
             hx, hy, hr = hx[ok], hy[ok], hr[ok]
-            flat = pts.reshape(-1, 2)[present.reshape(-1)].astype(np.float32)
-            counts = np.count_nonzero(present, axis=1)  # each profile's candidates are contiguous in flat
-            group_starts = (np.cumsum(counts) - counts)[counts > 0]
-            score = np.empty(hx.size, np.int64)
-            for s0 in range(0, hx.size, 128):  # bounded memory: 128 hypotheses × all candidates
-                hxs, hys, hrs = (v[s0:s0 + 128, None].astype(np.float32) for v in (hx, hy, hr))
-                dist = flat[None, :, 0] - hxs  # |‖p − c‖ − r| in place: a third of hypot's time
-                dist *= dist
-                dist += (flat[None, :, 1] - hys) ** 2
-                np.sqrt(dist, out=dist)
-                dist -= hrs
-                close = np.abs(dist, out=dist) < tol
-                score[s0:s0 + 128] = np.logical_or.reduceat(close, group_starts, axis=1).sum(axis=1)
             # Reflections inside the rim are compressed into rings concentric with it, which
             # are circles too, and the rim itself may be invisible where ball and background
             # match: among well-supported hypotheses take the largest.

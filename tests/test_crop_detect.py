@@ -54,6 +54,32 @@ def test_geometric_fit_is_scale_invariant(scale, cx, cy, arc):
     assert np.allclose([geo.cx, geo.cy, geo.r], [cx * scale, cy * scale, 10.0 * scale], rtol=1e-6, atol=1e-6 * scale)
 
 
+@settings(max_examples=30, deadline=None)
+@given(r=st.floats(20.0, 3000.0), seed=st.integers(0, 2**16))
+def test_ransac_support_counts_the_profiles_a_brute_force_distance_does(r, seed):
+    """The ray form of the RANSAC score equals counting, per profile, candidates with
+    |‖p − c‖ − r| < tol, except for candidates within float32 rounding of the band's edge
+    (held 1e-3·tol away here)."""
+    rng = np.random.default_rng(seed)
+    k, m = 360, 4
+    centre = bd.Circle(rng.uniform(-1e3, 5e3), rng.uniform(-1e3, 5e3), r)
+    tol = max(0.75, 0.003 * r)
+    radius = r + rng.uniform(-8.0 * tol, 8.0 * tol, (k, m))
+    radius[rng.random((k, m)) < 0.3] = np.nan  # absent candidates
+    angles = np.linspace(0.0, 2.0 * np.pi, k, endpoint=False)
+    e = {"circle": centre, "radius": radius, "angles": angles}
+    hx = centre.cx + rng.uniform(-0.3, 0.3, 200) * r
+    hy = centre.cy + rng.uniform(-0.3, 0.3, 200) * r
+    hr = r * rng.uniform(0.7, 1.3, 200)
+    px = centre.cx + radius * np.cos(angles)[:, None]
+    py = centre.cy + radius * np.sin(angles)[:, None]
+    dist = np.abs(np.hypot(px[None] - hx[:, None, None], py[None] - hy[:, None, None]) - hr[:, None, None])
+    clear = ~(np.abs(dist - tol) < 1e-3 * tol).any(axis=(1, 2))  # no candidate on the band's edge
+    brute = np.count_nonzero((dist < tol).any(axis=2), axis=1)
+    assert clear.sum() > 100
+    np.testing.assert_array_equal(bd._ransac_support(e, hx, hy, hr, tol)[clear], brute[clear])
+
+
 def test_degenerate_points_raise():
     pts = np.stack([np.arange(10.0), np.arange(10.0)], axis=1)  # collinear
     with pytest.raises((ProcessingError, np.linalg.LinAlgError)):
