@@ -27,9 +27,9 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    the rim, on a window that reaches only a fraction of a pixel inside the rim hypothesis
    (:func:`fit_blurred_steps`); the blur width σ is estimated once per image, from the
    sharpest quarter of the profiles (:func:`estimate_rim_blur`: reflected detail and noise
-   only widen an edge, and excess σ moves the rim inward). Then robust
-   geometric circle fit, re-centred profiles,
-   repeat. Maximum-gradient edges (step 2) sit 0.3–0.5 px inside the rim on average,
+   only widen an edge, and excess σ moves the rim inward). Then robust geometric circle
+   fit, re-centred profiles, repeat; on a sharp rim the radius is finally refitted with σ
+   from a lower quantile of the profiles' widths (:func:`rim_blur`). Maximum-gradient edges (step 2) sit 0.3–0.5 px inside the rim on average,
    because just inside it the reflection is compressed into rings parallel to the rim,
    often stronger edges than the rim itself. A linear (HDR) winner with fewer than 80 %
    inliers is also refitted with an edge search that reaches further toward each edge's
@@ -1187,19 +1187,29 @@ BLUR_GRID_PX = 0.05
 """Grid of rim positions in the blur estimate (a coarser 0.1 px grid changes σ enough to move the rim)."""
 
 BLUR_QUANTILE = 0.25
-"""The rim's σ is this quantile of the per-profile widths (see :func:`estimate_rim_blur`)…"""
+"""The rim's σ is this quantile of the per-profile widths (see :func:`rim_blur`)…"""
 
 BLUR_SHARP_BELOW = 1.2
-"""… or, on a display-encoded frame whose median per-profile width is below this (pixels: a
-sharp rim), …"""
+"""… except on a sharp rim, whose median per-profile width is below this (pixels), …"""
 
 BLUR_SHARP_QUANTILE = 0.15
-"""… this lower quantile: on a sharp rim the widening by reflected detail is large against σ.
-Over the 98 benchmark frames (8-bit) the radius error improved on 26 captures and got worse on
-4, centre error 0.26 / 1.64 → 0.21 / 1.56 px, radius error 0.19 / 1.11 → 0.11 / 1.11 %
-(median / p95); blurred rims (median width 1.2 px or more) are unchanged. On linear (HDR)
-frames the radius improved too (18 better, 6 worse) but centres did not: the nine small
-captures of the tests went from 0.12 to 0.26 px at the median (benchmark, 2026-12)."""
+"""… where the circle fit of a display-encoded frame takes this lower quantile (on a sharp rim
+the widening by reflected detail is large against σ). Over the 98 benchmark frames (8-bit) the
+radius error improved on 26 captures and got worse on 4, centre error 0.26 / 1.64 → 0.21 /
+1.56 px, radius error 0.19 / 1.11 → 0.11 / 1.11 % (median / p95); blurred rims (median width
+1.2 px or more) are unchanged. On linear (HDR) frames centres did not improve (median 0.170 →
+0.178 px; the nine small captures of the tests 0.12 → 0.26 px), so their circle keeps the
+quarter quantile; 0.10 on 8-bit frames was worse (centre 0.21 → 0.25 px, benchmark, 2026-12)…"""
+
+BLUR_RADIUS_QUANTILE = 0.10
+"""… and the radius of every sharp rim is refitted, its centre kept, with this lower quantile
+(:func:`apply_rim_step`): an overstated σ moves every profile's rim inward alike, which shifts
+the radius but not the centre. On the HDR benchmark captures at 0.7 px defocus the quarter
+quantile is 0.94 px at the median, this one 0.78 px, and the σ that puts the rim on the truth
+(from the true circle) 0.75 px. Over the 98 benchmark captures, HDR radius error 0.130 → 0.094 %
+at the median (24 captures better, 7 worse; at 0.7 px defocus 0.262 → 0.143 %), 8-bit 0.113 →
+0.106 % (12 better, 7 worse; at blur 0 p95 0.47 → 0.35 %), centres unchanged; 0.05 was no
+better on 8-bit frames (0.109 %; benchmark, 2026-12)."""
 
 BLUR_WINDOW = (-0.5, 6.0)
 """Common window (t − t₀, pixels) on which the candidate blur widths are compared."""
@@ -1412,21 +1422,13 @@ def _step_profiles(pixels: np.ndarray, circle: Circle, n_angles: int, inner: flo
     return lum, weights, t, angles
 
 
-def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linear", n_angles: int = 90) -> float:
-    """The rim's blur width σ (pixels), from the profiles whose edge is sharpest.
+def rim_blur_widths(pixels: np.ndarray, circle: Circle, encoding: str = "linear", n_angles: int = 90) -> np.ndarray:
+    """Per-profile blur widths σ (pixels) of the rim, on ``n_angles`` profiles (the smallest
+    of STEP_SIGMAS alone when fewer than 12 profiles can be fitted).
 
     Each profile's blurred-step fit is compared over the candidate widths of STEP_SIGMAS on
     a common window t − t₀ ∈ [−0.5, 6] px (residual relative to the profile's spread in the
     window, scale-free); the profile's own σ is the minimum, refined by a parabola in log σ.
-    The ball's σ is the ``BLUR_QUANTILE`` of these: reflected detail just inside the rim
-    (a whole hemisphere is compressed into its last pixels) can only widen an edge, never
-    sharpen it, so the median over profiles overstates the blur — and the rim's fitted
-    position moves inward by one (noisy) to four (noise-free) pixels per pixel of excess σ.
-    On a noise-free pure step the quantile can fall below the true width (outward bias).
-    On a sharp rim of a display-encoded frame (median width below ``BLUR_SHARP_BELOW``) the
-    lower ``BLUR_SHARP_QUANTILE`` is taken: on sharp rims the quarter quantile overstates σ
-    (HDR benchmark captures at 0.7 px defocus: 0.94 against the 0.77 px that puts the rim on
-    the truth, at the median).
     """
     p, w, t, _ = _step_profiles(pixels, circle, n_angles, 2.0, 8.0, encoding)
     sigmas = np.asarray(STEP_SIGMAS, float)
@@ -1436,7 +1438,7 @@ def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linea
         rel[i] = np.where(np.isfinite(fit["offset"]), fit["relative_residual"], np.nan)
     ok = np.isfinite(rel).sum(axis=0) >= 3
     if np.count_nonzero(ok) < 12:
-        return float(sigmas[0])
+        return np.full(1, sigmas[0])
     rel = np.where(np.isfinite(rel[:, ok]), rel[:, ok], np.inf)
     j = np.argmin(rel, axis=0)
     jj = np.clip(j, 1, sigmas.size - 2)
@@ -1449,9 +1451,32 @@ def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linea
         frac = np.where(good, 0.5 * (a - c) / np.where(good, den, 1.0), 0.0)
     frac = np.clip(frac, -1.0, 1.0)
     step = np.where(frac >= 0, x[np.minimum(jj + 1, sigmas.size - 1)] - x[jj], x[jj] - x[jj - 1])
-    own = np.exp(x[j] + frac * step)
-    sharp = encoding == "display" and float(np.median(own)) < BLUR_SHARP_BELOW
-    return float(np.quantile(own, BLUR_SHARP_QUANTILE if sharp else BLUR_QUANTILE))
+    return np.exp(x[j] + frac * step)
+
+
+def rim_blur(widths: np.ndarray, encoding: str = "linear", for_radius: bool = False) -> float:
+    """The ball's σ from the per-profile widths of :func:`rim_blur_widths`: their
+    ``BLUR_QUANTILE``. Reflected detail just inside the rim (a whole hemisphere is compressed
+    into its last pixels) can only widen an edge, never sharpen it, so the median over
+    profiles overstates the blur — and the rim's fitted position moves inward by one (noisy)
+    to four (noise-free) pixels per pixel of excess σ. On a noise-free pure step the quantile
+    can fall below the true width (outward bias).
+
+    On a sharp rim (median width below ``BLUR_SHARP_BELOW``) the quarter quantile overstates
+    σ (HDR benchmark captures at 0.7 px defocus: 0.94 against the 0.75 px that puts the rim
+    on the truth, at the median), and lower quantiles are taken: ``BLUR_RADIUS_QUANTILE`` for
+    the radius (``for_radius``), ``BLUR_SHARP_QUANTILE`` for the circle fit of a
+    display-encoded frame."""
+    quantile = BLUR_QUANTILE
+    if float(np.median(widths)) < BLUR_SHARP_BELOW:
+        quantile = BLUR_RADIUS_QUANTILE if for_radius else BLUR_SHARP_QUANTILE if encoding == "display" else quantile
+    return float(np.quantile(widths, quantile))
+
+
+def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linear", n_angles: int = 90) -> float:
+    """The rim's blur width σ (pixels) for the circle fit: :func:`rim_blur` of
+    :func:`rim_blur_widths`."""
+    return rim_blur(rim_blur_widths(pixels, circle, encoding, n_angles), encoding)
 
 
 def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) -> tuple[float, float] | None:
@@ -1573,16 +1598,19 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     and 0.01 % worse) for about 20 % less time in this stage; on linear (HDR) pixels choosing
     that way was worse (orthographic set: centre 0.16 / 1.63 → 0.21 / 1.79 px). The edge-point
     circle is kept when the step model cannot be fitted (too few unclipped, contrasted
-    profiles) or moves it by more than max(2 px, 1 % r) beyond the largest start.
+    profiles) or moves it by more than max(2 px, 1 % r) beyond the largest start. On a sharp
+    rim one more pass with the lower σ of ``BLUR_RADIUS_QUANTILE`` gives the radius (the
+    centre, edge points and residual stay those of the fit).
     """
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
     c = detection.circle
     unit = max(1.0, RIM_START_FRACTION * c.r)
     try:
-        sigma = estimate_rim_blur(_as_float(pixels), c, encoding)
+        widths = rim_blur_widths(_as_float(pixels), c, encoding)
     except ProcessingError:
         return detection
+    sigma, radius_sigma = rim_blur(widths, encoding), rim_blur(widths, encoding, for_radius=True)
     fits = []
     select = RIM_SELECT_PASSES if len(RIM_STARTS) > 1 else STEP_PASSES
     choose_line = RIM_LINE and (encoding == "linear" or select == STEP_PASSES)
@@ -1605,6 +1633,14 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
         try:
             circle, pts, inl, facts = refine_rim_step(pixels, circle, encoding=encoding, sigma=sigma, rim_line=RIM_LINE,
                                                       passes=STEP_PASSES - select, reach=facts["rim_reach_px"])
+        except ProcessingError:
+            pass
+    if radius_sigma < sigma:  # a sharp rim: the radius from the lower σ, the centre kept (see rim_blur)
+        try:
+            sharp = refine_rim_step(pixels, circle, encoding=encoding, sigma=radius_sigma, rim_line=RIM_LINE, passes=1,
+                                    reach=facts["rim_reach_px"])[0]
+            if abs(sharp.r - circle.r) <= limit:
+                circle = Circle(circle.cx, circle.cy, sharp.r)
         except ProcessingError:
             pass
     detection.circle = circle

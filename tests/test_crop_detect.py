@@ -312,6 +312,33 @@ def test_rim_step_model_on_synth_captures():
     assert np.median(radius) <= 0.45, radius
 
 
+def test_a_sharp_rim_takes_its_radius_from_the_lower_blur_quantile(monkeypatch):
+    """Eight HDR ``synth`` captures at 0.7 px defocus (480×360, r 50…140 px): the quarter quantile
+    of the profile widths overstates σ on a sharp rim, which puts every profile's rim inward.
+    Stated tolerances (measured: signed median radius error −0.135 % with the radius from
+    BLUR_RADIUS_QUANTILE, −0.259 % from the quarter quantile; centre unchanged, 0.291 px):
+    within ±0.2 % with it, below −0.2 % without, and the same centres."""
+    from probetool.bench import crop as bench_crop
+
+    if not bench_crop._data_root().exists():
+        pytest.skip("shared test data (lat-long environments) not found")
+    envs = bench_crop.environments()
+    rng = np.random.default_rng(11)
+    caps = [bench_crop.make_capture(envs[k % len(envs)][1], rng, width=480, height=360, blur_px=0.7,
+                                    radius=rng.uniform(50, 140)) for k in range(8)]
+
+    def errors():
+        out = [bd.detect_ball(cap["hdr"]) for cap in caps]
+        radius = [100.0 * (d.circle.r - cap["truth"][2]) / cap["truth"][2] for d, cap in zip(out, caps)]
+        return float(np.median(radius)), [(d.circle.cx, d.circle.cy) for d in out]
+
+    with_lower, centres = errors()
+    monkeypatch.setattr(bd, "BLUR_RADIUS_QUANTILE", bd.BLUR_QUANTILE)
+    without, centres_without = errors()
+    assert abs(with_lower) <= 0.2 and without < -0.2, (with_lower, without)
+    np.testing.assert_allclose(centres, centres_without, atol=1e-9)
+
+
 def test_display_encoded_frames_and_bad_encoding():
     """The same captures as 8-bit sRGB frames (14–21 % of the pixels clipped), decoded before the
     step fit with the clipped samples censored. Stated tolerances (measured 0.23 px and 0.48 %;
