@@ -15,27 +15,17 @@ Pipeline (all vectorised; cost is dominated by one downscale of the frame):
    ``K`` radial profiles (``cv2.remap``, bilinear) through the candidate rim; on each
    profile the edge is the extremum of the smoothed radial derivative, located to
    sub-pixel precision by a parabola through the three samples around it.
-3. **Circle fit.** Algebraic fit first (Kåsa 1976: linear least squares on
-   x² + y² + Dx + Ey + F = 0), then the geometric fit min Σ wᵢ(‖pᵢ − c‖ − r)² by
-   Gauss–Newton with Tukey-biweight IRLS weights (scale 1.4826·MAD; Chernov, *Circular and
-   Linear Regression*, 2010, ch. 4). Profiles are re-sampled around the new circle with a
-   narrower window and the fit repeated.
-4. **Rim-step model** (the chosen candidate only; :func:`refine_rim_step`). The rim is
-   found again on full-resolution radial profiles of *linear* luminance (sRGB-decoded for
-   display-encoded frames, clipped samples censored) by fitting, per profile, a blurred
-   step over a linear background plus the √depth variation of the reflection just inside
-   the rim, on a window that reaches only a fraction of a pixel inside the rim hypothesis
-   (:func:`fit_blurred_steps`); the blur width σ is estimated once per image, from the
-   sharpest quarter of the profiles (:func:`estimate_rim_blur`: reflected detail and noise
-   only widen an edge, and excess σ moves the rim inward). Then robust geometric circle
-   fit, re-centred profiles, repeat; on a sharp rim the radius is finally refitted with σ
-   from a lower quantile of the profiles' widths (:func:`rim_blur`). Maximum-gradient edges (step 2) sit 0.3–0.5 px inside the rim on average,
-   because just inside it the reflection is compressed into rings parallel to the rim,
-   often stronger edges than the rim itself. A linear (HDR) winner with fewer than 80 %
-   inliers is also refitted with an edge search that reaches further toward each edge's
-   brighter side (a defocused ball before a far brighter window, whose log-domain edges lie
-   pixels inside the rim), and that fit replaces it when its rim-step model holds clearly
-   more profiles (:func:`_rim_step_or_bright_side`).
+3. **Circle fit** (:mod:`probetool.circle_fit`). Algebraic fit first (Kåsa), then the
+   geometric fit by Gauss–Newton with Tukey-biweight IRLS weights. Profiles are re-sampled
+   around the new circle with a narrower window and the fit repeated.
+4. **Rim-step model** (the chosen candidate only; :mod:`probetool.rim_step`). The rim is
+   found again on full-resolution profiles of *linear* luminance by fitting a blurred step to
+   each, with one blur width σ for the ball; maximum-gradient edges (step 2) sit 0.3–0.5 px
+   inside the rim on average, on the reflected rings just inside it. A linear (HDR) winner
+   with fewer than 80 % inliers is also refitted with an edge search that reaches further
+   toward each edge's brighter side (a defocused ball before a far brighter window, whose
+   log-domain edges lie pixels inside the rim), and that fit replaces it when its rim-step
+   model holds clearly more profiles (:func:`_rim_step_or_bright_side`).
 5. **Confidence** ∈ [0, 1]: inlier fraction of the edge points (|residual| ≤ 1 px +
    0.5 % r) × a contrast factor (median edge step in log units)
    × an interior-structure factor (a ball mirrors a whole environment, so its interior
@@ -57,16 +47,7 @@ of the grazing ray (angle α at depth δ = r·α²/8), often as dark as the back
 so the strongest edge is the first bright reflected feature a few tenths of a pixel inside
 the silhouette; the rim-step model removes most of that (−0.06 % from the exact circle).
 Pixel conventions are not the cause: on a uniform environment (a pure step) the edge points
-land on the truth to 0.02 px. The rim-step model's position follows the blur width σ it is
-given (a σ too large moves it inward, too small outward), so on a pure step it is off by up
-to 0.4 px with noise and 0.7 px without; its result is accepted only within
-max(2 px, 1 % r) beyond its largest start. σ is itself estimated about the edge-point
-circle, and a circle 1 px too large gives a σ 0.25–0.4 px too small (blur 1.5 px, r ≈ 50 px),
-which moves the rim outward by about as much again: a start error of the edge points on a
-small blurred ball largely persists (a start 0.99 px too large ends 1.09 px too large; the
-largest HDR radius errors). Searching ±3 px instead of ±1 px for each profile's rim in the
-blur estimate makes σ independent of the start but overstates it by the reflected rings
-(ortho radius p95 1.59 → 1.16 %, median centre error 0.16 → 0.21 px; benchmark, 2026-12).
+land on the truth to 0.02 px. The rim-step model's own limits are in :mod:`probetool.rim_step`.
 On 8-bit frames of a dark ball against a background clipped nearly all round, the edge
 points lie where the log-luminance is steepest, toward the dark side by more than the ±1 px
 in which they are re-located on linear luminance (1.3–2.3 px inside on balls of r ≈ 50 px),
@@ -84,8 +65,8 @@ on the exact circle). In the fourth a background edge of the other polarity lies
 outside such an arc and the outermost-edge rule takes it (7 px off; requiring half the
 profile's strongest derivative instead of a tenth fixes it but raises the median centre
 error by 0.06 px and the size-range p95 by 0.37 px). The detector is also sensitive to tiny
-changes of the image on a few captures: relative perturbations of 1e-6 move 15 of the 98 HDR
-benchmark captures by more than 0.05 px, one by 1 px (discrete choices: which profiles set
+changes of the image on a few captures: relative perturbations of 1e-6 move about 15 of the 98 HDR
+benchmark captures by more than 0.05 px, one by 1–2 px (discrete choices: which profiles set
 the blur estimate, the rim line's least-median start, the best of the rim-step starts;
 measured in the benchmark), so per-capture differences of a few tenths of a pixel between
 two versions of the detector can be noise rather than a change in accuracy.
@@ -103,11 +84,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from probetool.color import luminance as _luminance
-from probetool.color import srgb_decode as srgb_to_linear
-
+from probetool.circle_fit import Circle, fit_circle_algebraic, fit_circle_geometric
 from probetool.errors import InputError, ProcessingError
 from probetool.log import info, warn
+from probetool.radial_profiles import as_float_pixels, luminance, profile_samples
+from probetool.rim_step import apply_rim_step
 
 
 WORK_SIZE = 768
@@ -185,17 +166,6 @@ AMBIGUITY_RATIO = 0.85
 """A second distinct candidate scoring at least this fraction of the best one is reported."""
 
 
-@dataclass(frozen=True)
-class Circle:
-    """A circle in continuous image coordinates (pixel centres at j + ½, i + ½)."""
-
-    cx: float
-    cy: float
-    r: float
-
-    def as_list(self) -> list[float]:
-        return [float(self.cx), float(self.cy), float(self.r)]
-
 
 @dataclass
 class Detection:
@@ -239,11 +209,6 @@ class Detection:
 
 
 
-def luminance(pixels: np.ndarray) -> np.ndarray:
-    """Rec.709 luminance (probetool.color) of an H×W×C image, or an H×W grey one, in float32."""
-    if pixels.ndim == 2:
-        return pixels.astype(np.float32, copy=False)
-    return _luminance(pixels, np.float32)
 
 
 def _safe_log(lum: np.ndarray, floor: float) -> np.ndarray:
@@ -266,13 +231,6 @@ def _log_floor(lum: np.ndarray) -> float:
     return max(high * 1e-4, 1e-30)
 
 
-def _as_float(pixels: np.ndarray) -> np.ndarray:
-    """float32 pixels with only the channels :func:`luminance` reads: grey (H, W) or colour
-    (H, W, 3); alpha and any further channels are dropped (OpenCV resizes at most four)."""
-    pixels = np.asarray(pixels)
-    if pixels.ndim == 3:
-        pixels = pixels[..., :3] if pixels.shape[2] >= 3 else pixels[..., 0]
-    return pixels if pixels.dtype == np.float32 else pixels.astype(np.float32)
 
 
 def work_image(pixels: np.ndarray, work_size: int) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -281,7 +239,7 @@ def work_image(pixels: np.ndarray, work_size: int) -> tuple[np.ndarray, np.ndarr
     the scale factor and the log floor."""
     import cv2
 
-    pixels = _as_float(pixels)
+    pixels = as_float_pixels(pixels)
     h, w = pixels.shape[:2]
     factor = int(np.ceil(max(h, w) / work_size - 1e-9))
     scale = min(1.0, work_size / max(h, w))
@@ -314,114 +272,9 @@ def _to_uint8(log_lum: np.ndarray) -> np.ndarray:
     return np.clip((log_lum - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
 
 
-# ----------------------------------------------------------------------------- circle fits
-
-
-def fit_circle_algebraic(points: np.ndarray, weights: np.ndarray | None = None) -> Circle:
-    """Kåsa fit: weighted linear least squares on x² + y² + D·x + E·y + F = 0."""
-    x, y = points[:, 0], points[:, 1]
-    w = np.ones_like(x) if weights is None else weights
-    mx, my = np.average(x, weights=w), np.average(y, weights=w)
-    u, v = x - mx, y - my  # centred for conditioning
-    a = np.stack([u, v, np.ones_like(u)], axis=1) * np.sqrt(w)[:, None]
-    b = -(u * u + v * v) * np.sqrt(w)
-    (d, e, f), _, rank, sv = np.linalg.lstsq(a, b, rcond=None)
-    if rank < 3 or sv[-1] < 1e-9 * sv[0]:
-        raise ProcessingError("degenerate edge points (collinear or too few): no circle fits them")
-    cx, cy = -d / 2.0, -e / 2.0
-    r2 = cx * cx + cy * cy - f
-    if not r2 > 0:
-        raise ProcessingError("degenerate edge points: no circle fits them")
-    return Circle(cx + mx, cy + my, float(np.sqrt(r2)))
-
-
-def _median(values: np.ndarray) -> float:
-    """``np.median`` of a finite 1-D array (same value), without its overhead: it runs in every
-    robust-fit iteration."""
-    n = values.size
-    middle = np.partition(values, [(n - 1) // 2, n // 2])
-    return float(0.5 * (middle[(n - 1) // 2] + middle[n // 2]))
-
-
-def _mad_scale(residuals: np.ndarray) -> float:
-    """Robust residual scale 1.4826·median(|r − median(r)|) (the MAD, consistent for a Gaussian)."""
-    return 1.4826 * _median(np.abs(residuals - _median(residuals)))
-
-
-def fit_circle_geometric(points: np.ndarray, start: Circle, weights: np.ndarray | None = None,
-                         iterations: int = 30, robust: bool = True,
-                         max_scale: float | None = None) -> tuple[Circle, np.ndarray]:
-    """Geometric circle fit min Σ wᵢ ρ(‖pᵢ − c‖ − r) by Gauss–Newton with Tukey IRLS weights.
-
-    The residual scale is 1.4826·MAD, capped at ``max_scale`` pixels: with a cap the fit is
-    mode-seeking — it stays on the tight cluster of rim points near ``start`` instead of
-    being dragged by a diffuse minority of inner edges.
-
-    Returns the circle and the final per-point robust weights (0 for rejected points).
-    """
-    x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
-    prior = np.ones_like(x) if weights is None else np.asarray(weights, dtype=np.float64)
-    cx, cy, r = start.cx, start.cy, start.r
-    robust_w = np.ones_like(x)
-    for _ in range(iterations):
-        dx, dy = x - cx, y - cy
-        dist = np.maximum(np.hypot(dx, dy), 1e-12)
-        res = dist - r
-        if robust:
-            scale = max(_mad_scale(res), 0.05)
-            if max_scale is not None:
-                scale = min(scale, max_scale)
-            t = res / (4.685 * scale)
-            robust_w = np.where(np.abs(t) < 1.0, (1.0 - t * t) ** 2, 0.0)
-        w = prior * robust_w
-        if np.count_nonzero(w) < 3:
-            break
-        jac = np.stack([-dx / dist, -dy / dist, -np.ones_like(dist)], axis=1)
-        wjac = jac * w[:, None]  # normal equations: the Jacobian's columns are unit-scale, 3×3
-        try:
-            step = np.linalg.solve(wjac.T @ jac, -(wjac.T @ res))
-        except np.linalg.LinAlgError:  # all weight on one direction: no unique step
-            break
-        cx, cy, r = cx + step[0], cy + step[1], r + step[2]
-        if np.abs(step).max() < 1e-7:
-            break
-    if not (np.isfinite([cx, cy, r]).all() and r > 0):
-        raise ProcessingError("circle fit diverged")
-    return Circle(float(cx), float(cy), float(abs(r))), robust_w
-
-
 # ----------------------------------------------------------------------------- edge profiles
 
 
-def _profile_samples(pixels: np.ndarray, circle: Circle, half_width: float, n_angles: int,
-                     step: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Log-luminance along radial profiles crossing ``circle``.
-
-    Returns (log-lum K×S, radii S, angles K, in-frame mask K×S).
-    """
-    import cv2
-
-    h, w = pixels.shape[:2]
-    radii = circle.r + np.arange(-half_width, half_width + 1e-9, step)
-    radii = radii[radii > 0.5]
-    angles = np.linspace(0.0, 2.0 * np.pi, n_angles, endpoint=False)
-    ca, sa = np.cos(angles)[:, None], np.sin(angles)[:, None]
-    xs = circle.cx + radii[None, :] * ca
-    ys = circle.cy + radii[None, :] * sa
-    inside = (xs >= 0.5) & (xs <= w - 0.5) & (ys >= 0.5) & (ys <= h - 0.5)
-    # Sample from a region of interest only: the frame may be 24 MP.
-    x0 = int(max(0, np.floor(xs.min()) - 2))
-    y0 = int(max(0, np.floor(ys.min()) - 2))
-    x1 = int(min(w, np.ceil(xs.max()) + 3))
-    y1 = int(min(h, np.ceil(ys.max()) + 3))
-    if x1 <= x0 or y1 <= y0:
-        return np.zeros((n_angles, radii.size)), radii, angles, np.zeros((n_angles, radii.size), bool)
-    roi = pixels[y0:y1, x0:x1]  # a view: OpenCV reads row-strided arrays without a copy
-    mx = (xs - 0.5 - x0).astype(np.float32)  # OpenCV puts pixel centres at integers
-    my = (ys - 0.5 - y0).astype(np.float32)
-    sampled = cv2.remap(roi, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    lum = luminance(sampled) if sampled.ndim == 3 else sampled
-    return lum, radii, angles, inside
 
 
 def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_angles: int, floor: float,
@@ -454,7 +307,7 @@ def edge_candidates(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     """
     import cv2
 
-    lum, radii, angles, inside = _profile_samples(pixels, circle, half_width, n_angles, step)
+    lum, radii, angles, inside = profile_samples(pixels, circle, half_width, n_angles, step)
     whole = inside.all(axis=1)
     # A profile that leaves the frame is kept where it is inside: past the border the samples
     # repeat the border pixel (no derivative, so no edge). Dropping it would leave the arc of a
@@ -687,7 +540,7 @@ def refine_circle(pixels: np.ndarray, start: Circle, *, floor: float | None = No
     be a region of the frame, see :func:`luminance_region`). ``strict_peaks`` and
     ``bright_reach``: see :func:`edge_candidates`.
     """
-    pixels = _as_float(pixels)
+    pixels = as_float_pixels(pixels)
     if floor is None:
         floor = _log_floor(luminance(pixels[::4, ::4]) if pixels.ndim == 3 else pixels[::4, ::4])
     circle = start
@@ -1017,7 +870,7 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
     start_time = time.perf_counter()
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
-    pixels = _as_float(pixels)
+    pixels = as_float_pixels(pixels)
     if pixels.ndim not in (2, 3) or min(pixels.shape[:2]) < 16:
         raise InputError(f"image of shape {pixels.shape} is too small to hold a ball")
     h, w = pixels.shape[:2]
@@ -1124,7 +977,7 @@ def debug_overlay(pixels: np.ndarray, detection: Detection, max_size: int = 1600
     """
     import cv2
 
-    pixels = _as_float(pixels)
+    pixels = as_float_pixels(pixels)
     rgb = pixels if pixels.ndim == 3 else np.repeat(pixels[..., None], 3, axis=2)
     h, w = rgb.shape[:2]
     s = min(1.0, max_size / max(h, w))
@@ -1160,492 +1013,3 @@ def debug_overlay(pixels: np.ndarray, detection: Detection, max_size: int = 1600
     cv2.rectangle(canvas, (0, 0), (min(canvas.shape[1] - 1, tw + 16), th + base + 12), (0, 0, 0), -1)
     cv2.putText(canvas, caption, (8, th + 6), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (255, 255, 255), thick, cv2.LINE_AA)
     return canvas[..., ::-1].astype(np.float32) / 255.0
-
-
-# ----------------------------------------------------------------------------- blurred-step rim model
-
-
-STEP_SIGMAS = (0.5, 0.62, 0.78, 0.95, 1.15, 1.4, 1.7, 2.05, 2.5)
-"""Candidate widths (pixels) of the rim's blur (pixel footprint ⊗ bilinear sampling ⊗ defocus)."""
-
-STEP_GRID_PX = 0.05
-"""Spacing of the grid of rim positions tried on each profile (refined by a parabola)."""
-
-STEP_SAMPLE_PX = 0.25
-"""Radial sample spacing of the profiles the step model is fitted to."""
-
-STEP_FIT_SCALE = 0.25
-"""Cap (pixels, at least 0.3 σ) of the robust residual scale in the step passes' circle fit: mode-seeking."""
-
-STEP_MAX_PROFILES = 360
-"""At most this many radial profiles per step pass (statistical error ≈ rms/√(N/2), a few hundredths of a pixel)."""
-
-STEP_PASSES = 3
-"""Step-model passes (profile fit → robust circle fit → re-centred profiles)."""
-
-BLUR_GRID_PX = 0.05
-"""Grid of rim positions in the blur estimate (a coarser 0.1 px grid changes σ enough to move the rim)."""
-
-BLUR_QUANTILE = 0.25
-"""The rim's σ is this quantile of the per-profile widths (see :func:`rim_blur`)…"""
-
-BLUR_SHARP_BELOW = 1.2
-"""… except on a sharp rim, whose median per-profile width is below this (pixels), …"""
-
-BLUR_SHARP_QUANTILE = 0.15
-"""… where the circle fit of a display-encoded frame takes this lower quantile (on a sharp rim
-the widening by reflected detail is large against σ). Over the 98 benchmark frames (8-bit) the
-radius error improved on 26 captures and got worse on 4, centre error 0.26 / 1.64 → 0.21 /
-1.56 px, radius error 0.19 / 1.11 → 0.11 / 1.11 % (median / p95); blurred rims (median width
-1.2 px or more) are unchanged. On linear (HDR) frames centres did not improve (median 0.170 →
-0.178 px; the nine small captures of the tests 0.12 → 0.26 px), so their circle keeps the
-quarter quantile; 0.10 on 8-bit frames was worse (centre 0.21 → 0.25 px, benchmark, 2026-12)…"""
-
-BLUR_RADIUS_QUANTILE = 0.10
-"""… and the radius of every sharp rim is refitted, its centre kept, with this lower quantile
-(:func:`apply_rim_step`): an overstated σ moves every profile's rim inward alike, which shifts
-the radius but not the centre. On the HDR benchmark captures at 0.7 px defocus the quarter
-quantile is 0.94 px at the median, this one 0.78 px, and the σ that puts the rim on the truth
-(from the true circle) 0.75 px. Over the 98 benchmark captures, HDR radius error 0.130 → 0.094 %
-at the median (24 captures better, 7 worse; at 0.7 px defocus 0.262 → 0.143 %), 8-bit 0.113 →
-0.106 % (12 better, 7 worse; at blur 0 p95 0.47 → 0.35 %), centres unchanged; 0.05 was no
-better on 8-bit frames (0.109 %; benchmark, 2026-12)."""
-
-BLUR_WINDOW = (-0.5, 6.0)
-"""Common window (t − t₀, pixels) on which the candidate blur widths are compared."""
-
-STEP_SQRT = True
-"""Model the reflection just inside the rim as level + β·√depth (a sphere's reflection angle
-changes as √depth near its rim), blurred like the step."""
-
-RIM_STARTS = (0.0, 1.0, 2.0, 3.0, 4.0)
-"""Starts of the rim-step refinement: the edge-point radius grown by these × max(1 px, 0.4 % r)."""
-
-RIM_START_FRACTION = 0.004
-"""The unit of ``RIM_STARTS`` as a fraction of the radius (at least one pixel)."""
-
-RIM_MIN_SUPPORT = 0.5
-"""A start's fit competes only with at least this fraction of the best-supported fit's inliers."""
-
-RIM_SELECT_PASSES = 1
-"""Rim-step passes run from every start before the winner is chosen and refined alone."""
-
-RIM_SELECT_GRID_PX = 0.1
-"""Spacing of the rim-position grid in the passes that only choose among the starts."""
-
-RIM_LINE = True
-"""Tie every profile's rim value to its background by one line for the whole ball,
-rim = α·background + g₀ (see :func:`fit_rim_line`), instead of a free step per profile.
-Used on 8-bit display frames too: over the 98 benchmark frames the centre error went from
-0.29 / 1.92 to 0.24 / 1.73 px (median / p95) and the radius error from 0.24 / 1.24 to
-0.19 / 1.23 %, for 20–30 % more detection time (benchmark, 2026-12), about half of which
-:func:`apply_rim_step` wins back. Fitting the line through unclipped profiles only was
-tried and left out (16 frames better, 10 worse)."""
-
-STEP_INSIDE = (0.5, 0.5)
-"""The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
-
-DISPLAY_CLIP = 1.0 - 0.5 / 255.0
-"""Display-encoded values at or above this are clipped highlights: excluded from the fit."""
-
-
-def _norm_cdf(x: np.ndarray) -> np.ndarray:
-    """Standard normal CDF Φ(x) = ½(1 + erf(x/√2)); erf by Abramowitz & Stegun 7.1.26 (|ε| < 1.5e-7)."""
-    z = np.abs(x) / np.sqrt(2.0)
-    t = 1.0 / (1.0 + 0.3275911 * z)
-    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
-    erf = 1.0 - poly * np.exp(-z * z)
-    return 0.5 * (1.0 + np.sign(x) * erf)
-
-
-def _blurred_sqrt_table() -> tuple[np.ndarray, np.ndarray]:
-    """G(x) = ∫ √max(x − v, 0) φ(v) dv (a √-ramp blurred by a unit Gaussian), tabulated."""
-    v = np.arange(-8.0, 8.0 + 1e-9, 0.01)
-    phi = np.exp(-0.5 * v * v) / np.sqrt(2.0 * np.pi) * 0.01
-    x = np.arange(-8.0, 64.0 + 1e-9, 0.02)
-    g = np.sqrt(np.maximum(x[:, None] - v[None, :], 0.0)) @ phi
-    return x, g
-
-
-_SQRT_X, _SQRT_G = _blurred_sqrt_table()
-
-
-def _blurred_sqrt(x: np.ndarray) -> np.ndarray:
-    return np.where(x < _SQRT_X[-1], np.interp(x, _SQRT_X, _SQRT_G), np.sqrt(np.maximum(x, 0.0)))
-
-
-def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with a·x = b for a batch (…×m×m, …×m) of small symmetric positive-definite systems:
-    Cholesky a = L·Lᵀ unrolled over m, each step vectorised over the batch (3–4× faster than
-    LAPACK's per-matrix calls for m ≤ 4)."""
-    m = a.shape[-1]
-    low = [[None] * m for _ in range(m)]
-    for j in range(m):
-        pivot = a[..., j, j] - sum(low[j][k] * low[j][k] for k in range(j))
-        low[j][j] = np.sqrt(np.maximum(pivot, 1e-300))
-        for i in range(j + 1, m):
-            low[i][j] = (a[..., i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
-    y = [None] * m
-    for i in range(m):  # L·y = b
-        y[i] = (b[..., i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i]
-    x = [None] * m
-    for i in reversed(range(m)):  # Lᵀ·x = y
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
-    return np.stack(x, axis=-1)
-
-
-def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.ndarray, sigma: float,
-                      reach: float, window: tuple[float, float] | None = None,
-                      grid_px: float = STEP_GRID_PX, rim_line: tuple[float, float] | None = None) -> dict:
-    """Per-profile rim position by least squares on a blurred step with a linear background.
-
-    Each profile pₖ(t) (t: radial offset from the current circle, outward) is modelled, for a
-    rim hypothesis t₀, on the window t − t₀ ∈ [−(a + b·σ), 4σ + 2] (``STEP_INSIDE`` = (a, b)) as
-
-        pₖ(t) = aₖ + bₖ·(t − t₀) + Δₖ·Φ((t₀ − t)/σ) + βₖ·√σ·G((t₀ − t)/σ)
-
-    — the background seen beside the ball (locally linear), the ball's step of height Δₖ
-    at the rim blurred by a Gaussian of width σ (pixel footprint ⊗ bilinear sampling ⊗
-    defocus; Φ the normal CDF), and the way the reflection changes just inside the rim: a
-    sphere's reflected direction turns as √depth there, so the reflection varies as
-    β·√(t₀ − t), blurred alike (G = √· ⊗ Gaussian, tabulated; ``STEP_SQRT``). The window
-    reaches only a short way inside: farther in, the reflection is compressed into rings
-    parallel to the rim (a whole hemisphere in the last pixels) whose edges are often
-    stronger than the rim, which biases maximum-gradient and half-way-crossing locators
-    inward. The coefficients enter linearly and are solved per profile (one BLAS product
-    for all profiles) for each t₀ of a grid over ±``reach``; t₀ maximises how much of the
-    window the step explains, SSE(line only) / SSE(step model) — a likelihood ratio that,
-    unlike the residual alone, does not prefer windows lying wholly on the smooth
-    background — refined by a parabola through the three best grid values. ``window``
-    overrides the window; ``grid_px`` is the spacing of the t₀ grid. ``weights`` (K×S) are 0 for clipped or out-of-frame samples, so
-    clipped highlights are censored, not fitted.
-
-    ``rim_line`` = (α, g₀) replaces the free step by the ball's rim value α·aₖ + g₀
-    (:func:`fit_rim_line`): Δₖ = (α − 1)·aₖ + g₀, one fewer unknown per profile, so that
-    the step's position can no longer trade against the reflection just inside it.
-
-    Returns ``offset`` (K, NaN where the fit is undetermined or the optimum lies on the edge
-    of the grid), ``delta`` (K), ``level`` (K, background at the rim), ``rms`` (K, residual)
-    and ``relative_residual`` (K, residual over the window's spread).
-    """
-    t = offsets
-    lo, hi = window if window is not None else (-STEP_INSIDE[0] - STEP_INSIDE[1] * sigma, 4.0 * sigma + 2.0)
-    grid = np.arange(-reach, reach + 1e-9, grid_px)
-    pw, ww = profiles.astype(np.float64), weights.astype(np.float64)
-    k = pw.shape[0]
-    m = (3 if rim_line is None else 2) + (1 if STEP_SQRT else 0)
-    gsize = grid.size
-    wp = ww * pw
-    scale = np.maximum(np.sqrt(np.sum(wp * pw, axis=1) / np.maximum(ww.sum(axis=1), 1e-30)), 1e-30)  # conditioning
-    pn = pw / scale[:, None]
-    wpn = ww * pn
-    rim_offset = None if rim_line is None else rim_line[1] / scale  # g₀ in each profile's units
-    # Normal equations of every window (line only, and the step model) for every rim hypothesis
-    # t₀ at once: the bases are G×S (zero outside the window, which moves with t₀), and each
-    # sum over samples is one product of the K×S weighted profiles with an S×(G·…) matrix.
-    inside = ((t[None, :] >= grid[:, None] + lo) & (t[None, :] <= grid[:, None] + hi)).astype(np.float64)
-    from_rim = (t[None, :] - grid[:, None]) * inside  # t − t₀ in the window
-    x = (grid[:, None] - t[None, :]) / sigma
-    step = _norm_cdf(x) * inside
-    ramp = [np.sqrt(sigma) * _blurred_sqrt(x) * inside] if STEP_SQRT else []
-
-    def moments(basis: np.ndarray) -> np.ndarray:  # Σₛ w·bᵢ·bⱼ: G×K×n×n
-        n = basis.shape[2]
-        outer = (basis[..., :, None] * basis[..., None, :]).transpose(1, 0, 2, 3).reshape(basis.shape[1], -1)
-        return (ww @ outer).reshape(k, gsize, n, n).transpose(1, 0, 2, 3)
-
-    def project(a: np.ndarray, basis: np.ndarray) -> np.ndarray:  # Σₛ aₖ·bᵢ: G×K×n
-        return (a @ basis.transpose(1, 0, 2).reshape(basis.shape[1], -1)).reshape(k, gsize, -1).transpose(1, 0, 2)
-
-    total = ((wpn * pn) @ inside.T).T
-    wsum = (ww @ inside.T).T
-    wmean = (wpn @ inside.T).T
-    counts = ((ww != 0) @ inside.T).T
-    line = np.stack([inside, from_rim], axis=2)  # the window without the step
-    n2, r2 = moments(line), project(wpn, line)
-    if rim_line is None:
-        basis = np.stack([inside, from_rim, step] + ramp, axis=2)  # G×S×(3|4)
-        rhs, total_y = project(wpn, basis), total
-    else:  # level·(1 + (α − 1)·Φ) + g₀·Φ: the known g₀·Φ moves to the left-hand side
-        basis = np.stack([inside + (rim_line[0] - 1.0) * step, from_rim] + ramp, axis=2)
-        off = rim_offset[None, :]
-        rhs = project(wpn, basis) - off[..., None] * project(ww, basis * step[..., None])
-        total_y = total - 2.0 * off * ((wpn @ step.T).T) + off * off * ((ww @ (step * step).T).T)
-    normal = moments(basis)
-    normal += (1e-9 * np.trace(normal, axis1=2, axis2=3) + 1e-9)[..., None, None] * np.eye(m)
-    c = _solve_spd(normal, rhs)  # G×K×m
-    sse = np.maximum(total_y - np.sum(c * rhs, axis=2), 0.0)
-    c2 = _solve_spd(n2 + 1e-9 * np.eye(2), r2)
-    sse_line = np.maximum(total - np.sum(c2 * r2, axis=2), 0.0)  # how much of it does the step explain?
-    mean = wmean / np.maximum(wsum, 1e-30)
-    spread = np.maximum(total - wsum * mean * mean, 1e-300)
-    if rim_line is not None:  # report (level, slope, Δ, β) as the free model does
-        delta = (rim_line[0] - 1.0) * c[..., 0] + rim_offset
-        c = np.concatenate([c[..., :2], delta[..., None], c[..., 2:]], axis=2)
-    score = (-sse_line / np.maximum(sse, 1e-12 * spread)).T  # K×G
-    rel = (sse / spread).T
-    mse = (sse / np.maximum(wsum, 1e-30)).T
-    coefs = np.zeros((k, gsize, 4))
-    coefs[..., :c.shape[2]] = np.transpose(c, (1, 0, 2)) * scale[:, None, None]
-    counts = counts.T
-    j = np.argmin(score, axis=1)
-    rows = np.arange(k)
-    jj = np.clip(j, 1, grid.size - 2)
-    a, b, c = score[rows, jj - 1], score[rows, jj], score[rows, jj + 1]
-    den = a - 2.0 * b + c
-    frac = np.where(den > 0, 0.5 * (a - c) / np.where(den > 0, den, 1.0), 0.0)
-    offset = grid[jj] + np.clip(frac, -1.0, 1.0) * grid_px
-    n = counts[rows, j]
-    interior = (j > 0) & (j < grid.size - 1) & (n >= 8)
-    best = coefs[rows, j]
-    rms = np.sqrt(mse[rows, j] * n / np.maximum(n - (5 if rim_line is None else 4), 1)) * scale
-    return {"offset": np.where(interior, offset, np.nan), "delta": best[:, 2], "level": best[:, 0], "rms": rms,
-            "relative_residual": rel[rows, j]}
-
-
-def _step_profiles(pixels: np.ndarray, circle: Circle, n_angles: int, inner: float, outer: float,
-                   encoding: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Linear-luminance radial profiles (K×S), their weights, offsets from the rim (S) and angles (K)."""
-    h = STEP_SAMPLE_PX
-    half = max(inner, outer)
-    lum, radii, angles, inside = _profile_samples(pixels, circle, half, n_angles, h)
-    t = radii - circle.r
-    keep = (t >= -inner - 1e-9) & (t <= outer + 1e-9)
-    lum, t, inside = lum[:, keep], t[keep], inside[:, keep]
-    lum = np.asarray(lum, dtype=np.float64)
-    finite = np.isfinite(lum)
-    weights = (inside & finite).astype(np.float64)
-    lum = np.where(finite, lum, 0.0)
-    if encoding == "display":
-        weights[lum >= DISPLAY_CLIP] = 0.0
-        lum = srgb_to_linear(lum)
-    return lum, weights, t, angles
-
-
-def rim_blur_widths(pixels: np.ndarray, circle: Circle, encoding: str = "linear", n_angles: int = 90) -> np.ndarray:
-    """Per-profile blur widths σ (pixels) of the rim, on ``n_angles`` profiles (the smallest
-    of STEP_SIGMAS alone when fewer than 12 profiles can be fitted).
-
-    Each profile's blurred-step fit is compared over the candidate widths of STEP_SIGMAS on
-    a common window t − t₀ ∈ [−0.5, 6] px (residual relative to the profile's spread in the
-    window, scale-free); the profile's own σ is the minimum, refined by a parabola in log σ.
-    """
-    p, w, t, _ = _step_profiles(pixels, circle, n_angles, 2.0, 8.0, encoding)
-    sigmas = np.asarray(STEP_SIGMAS, float)
-    rel = np.full((sigmas.size, p.shape[0]), np.nan)
-    for i, sigma in enumerate(sigmas):
-        fit = fit_blurred_steps(p, w, t, sigma, 1.0, window=BLUR_WINDOW, grid_px=BLUR_GRID_PX)
-        rel[i] = np.where(np.isfinite(fit["offset"]), fit["relative_residual"], np.nan)
-    ok = np.isfinite(rel).sum(axis=0) >= 3
-    if np.count_nonzero(ok) < 12:
-        return np.full(1, sigmas[0])
-    rel = np.where(np.isfinite(rel[:, ok]), rel[:, ok], np.inf)
-    j = np.argmin(rel, axis=0)
-    jj = np.clip(j, 1, sigmas.size - 2)
-    cols = np.arange(rel.shape[1])
-    a, b, c = rel[jj - 1, cols], rel[jj, cols], rel[jj + 1, cols]
-    x = np.log(sigmas)
-    with np.errstate(invalid="ignore"):  # a neighbour without a fit (∞): no parabola
-        den = a - 2.0 * b + c
-        good = np.isfinite(den) & (den > 0) & (j == jj)
-        frac = np.where(good, 0.5 * (a - c) / np.where(good, den, 1.0), 0.0)
-    frac = np.clip(frac, -1.0, 1.0)
-    step = np.where(frac >= 0, x[np.minimum(jj + 1, sigmas.size - 1)] - x[jj], x[jj] - x[jj - 1])
-    return np.exp(x[j] + frac * step)
-
-
-def rim_blur(widths: np.ndarray, encoding: str = "linear", for_radius: bool = False) -> float:
-    """The ball's σ from the per-profile widths of :func:`rim_blur_widths`: their
-    ``BLUR_QUANTILE``. Reflected detail just inside the rim (a whole hemisphere is compressed
-    into its last pixels) can only widen an edge, never sharpen it, so the median over
-    profiles overstates the blur — and the rim's fitted position moves inward by one (noisy)
-    to four (noise-free) pixels per pixel of excess σ. On a noise-free pure step the quantile
-    can fall below the true width (outward bias).
-
-    On a sharp rim (median width below ``BLUR_SHARP_BELOW``) the quarter quantile overstates
-    σ (HDR benchmark captures at 0.7 px defocus: 0.94 against the 0.75 px that puts the rim
-    on the truth, at the median), and lower quantiles are taken: ``BLUR_RADIUS_QUANTILE`` for
-    the radius (``for_radius``), ``BLUR_SHARP_QUANTILE`` for the circle fit of a
-    display-encoded frame."""
-    quantile = BLUR_QUANTILE
-    if float(np.median(widths)) < BLUR_SHARP_BELOW:
-        quantile = BLUR_RADIUS_QUANTILE if for_radius else BLUR_SHARP_QUANTILE if encoding == "display" else quantile
-    return float(np.quantile(widths, quantile))
-
-
-def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linear", n_angles: int = 90) -> float:
-    """The rim's blur width σ (pixels) for the circle fit: :func:`rim_blur` of
-    :func:`rim_blur_widths`."""
-    return rim_blur(rim_blur_widths(pixels, circle, encoding, n_angles), encoding)
-
-
-def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) -> tuple[float, float] | None:
-    """The line rim = α·background + g₀ through the per-profile (background, rim value) pairs
-    of a free step fit: least median of squares over point pairs, then Tukey-weighted least
-    squares; None when it is undetermined.
-
-    Physics: a mirror sphere's rim reflects the grazing ray, which continues past the
-    ball. Seen from a finite distance it is the direction of the background just beside
-    the rim, so the rim is the ball's reflectance times that background (α = R, g₀ = 0);
-    from far away (the orthographic limit) every rim point reflects the same direction
-    straight behind the ball (α = 0, g₀ = R·L(−view)). One line covers both and every
-    camera in between, and ties the step at each profile to its own background.
-    """
-    x, y = np.asarray(background, np.float64), np.asarray(rim, np.float64)
-    ok = np.isfinite(x) & np.isfinite(y)
-    x, y = x[ok], y[ok]
-    if x.size < 12 or not np.ptp(x) > 0:
-        return None
-    # Start: least median of squares over lines through random pairs (robust to half outliers).
-    i, j = np.random.default_rng(0).integers(0, x.size, size=(2, 400))
-    pairs = np.abs(x[i] - x[j]) > 1e-12 * np.ptp(x)
-    if not pairs.any():
-        return None
-    i, j = i[pairs], j[pairs]
-    slopes = (y[i] - y[j]) / (x[i] - x[j])
-    offsets = y[i] - slopes * x[i]
-    k = np.argmin(np.median((y[None, :] - slopes[:, None] * x[None, :] - offsets[:, None]) ** 2, axis=1))
-    alpha, offset = float(slopes[k]), float(offsets[k])
-    for _ in range(iterations):
-        res = y - (alpha * x + offset)
-        scale = max(_mad_scale(res), 1e-12 * max(np.abs(y).max(), 1e-30))
-        u = res / (4.685 * scale)
-        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
-        if np.count_nonzero(w) < 12:
-            return None
-        sw = np.sqrt(w)
-        (alpha, offset), *_ = np.linalg.lstsq(np.stack([x, np.ones_like(x)], axis=1) * sw[:, None], y * sw, rcond=None)
-    if not np.isfinite([alpha, offset]).all():
-        return None
-    return float(alpha), float(offset)
-
-
-def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linear", sigma: float | None = None,
-                    passes: int = STEP_PASSES, rim_line: bool | None = None, reach: float | None = None,
-                    grid_px: float = STEP_GRID_PX) -> tuple[Circle, np.ndarray, np.ndarray, dict]:
-    """Sub-pixel circle from the blurred-step model of :func:`fit_blurred_steps` on full-resolution
-    profiles (linear luminance; sRGB-decoded when ``encoding == "display"``).
-
-    Each pass fits the rim position on every profile, then the circle by the robust geometric
-    fit (Tukey, prior weight ∝ the step's signal-to-residual ratio), and re-centres the
-    profiles on the new circle with a narrower search (``reach``, ± pixels, starts at
-    max(1.5, 1.5σ) unless given). ``sigma`` (the rim's blur) is
-    estimated by :func:`estimate_rim_blur` when not given. With ``rim_line`` (default:
-    ``RIM_LINE``) each pass first fits free steps, takes the ball's rim line through them
-    (:func:`fit_rim_line`) and locates the rim on every profile with it.
-
-    ``grid_px`` is the spacing of the rim-position grid of :func:`fit_blurred_steps`.
-
-    Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms, reach and
-    the rim line (α, g₀) of the last pass, None without one).
-    """
-    pixels = _as_float(pixels)
-    if rim_line is None:
-        rim_line = RIM_LINE
-    if sigma is None:
-        sigma = estimate_rim_blur(pixels, start, encoding)
-    circle = start
-    reach = max(1.5, 1.5 * sigma) if reach is None else float(reach)
-    pts = np.zeros((0, 2))
-    inl = np.zeros(0, bool)
-    rms = float("inf")
-    line = None
-    for _ in range(passes):
-        n_angles = int(np.clip(2.0 * np.pi * circle.r / 1.5, 90, STEP_MAX_PROFILES))
-        prof, w, t, angles = _step_profiles(pixels, circle, n_angles, reach + STEP_INSIDE[0] + STEP_INSIDE[1] * sigma,
-                                            reach + 4.0 * sigma + 2.5, encoding)
-        line = None
-        if rim_line:  # the ball's rim line from free fits on these profiles
-            free = fit_blurred_steps(prof, w, t, sigma, reach, grid_px=grid_px)
-            ok = np.isfinite(free["offset"])
-            line = fit_rim_line(free["level"][ok], (free["level"] + free["delta"])[ok])
-        fit = fit_blurred_steps(prof, w, t, sigma, reach, rim_line=line, grid_px=grid_px)
-        snr = np.abs(fit["delta"]) / np.maximum(fit["rms"], 1e-30)
-        ok = (np.isfinite(fit["offset"]) & np.isfinite(snr) & (snr >= 4.0)
-              & (np.abs(fit["delta"]) >= 0.03 * np.abs(fit["level"])))
-        if np.count_nonzero(ok) < 12:
-            raise ProcessingError("too few rim profiles fit a blurred step")
-        radius = circle.r + fit["offset"][ok]
-        a = angles[ok]
-        pts = np.stack([circle.cx + radius * np.cos(a), circle.cy + radius * np.sin(a)], axis=1)
-        prior = np.minimum(snr[ok] / np.median(snr[ok]), 2.0)
-        new, robust_w = fit_circle_geometric(pts, circle, prior, max_scale=max(STEP_FIT_SCALE, 0.3 * sigma))
-        if np.hypot(new.cx - circle.cx, new.cy - circle.cy) > 2.0 * reach or abs(new.r - circle.r) > 2.0 * reach:
-            break  # the step model disagrees wildly: keep the previous circle
-        circle = new
-        res = np.hypot(pts[:, 0] - circle.cx, pts[:, 1] - circle.cy) - circle.r
-        inl = robust_w > 0
-        rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("inf")
-        reach = max(1.0, min(reach, 4.0 * rms + 0.5))
-    return circle, pts, inl, {"rim_sigma_px": float(sigma), "rim_profiles": int(len(pts)), "rim_rms_px": rms,
-                              "rim_reach_px": float(reach), "rim_line": line}
-
-
-def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "linear") -> Detection:
-    """``detection`` with its circle refined by :func:`refine_rim_step` (edge points, inliers and
-    residual replaced by the step model's).
-
-    The step model converges only within about a pixel of the rim, and the edge-point circle
-    tends to sit inside it (on the first bright reflected feature), so it is started from
-    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r), sigma estimated once.
-    After ``RIM_SELECT_PASSES`` passes from each (on a ``RIM_SELECT_GRID_PX`` grid: choosing
-    needs less than finishing), the fit whose edge points agree best with their circle
-    (least residual RMS, among fits that keep at least ``RIM_MIN_SUPPORT`` of the
-    best-supported fit's inlier profiles) wins — profiles converge on one circle only at the
-    rim itself — and alone runs the remaining passes. On display frames the passes that choose
-    fit free steps and only the remaining passes the rim line (``RIM_LINE``): as good (98
-    benchmark frames: centre p95 1.73 → 1.64 px, radius p95 1.23 → 1.11 %, medians 0.01 px
-    and 0.01 % worse) for about 20 % less time in this stage; on linear (HDR) pixels choosing
-    that way was worse (orthographic set: centre 0.16 / 1.63 → 0.21 / 1.79 px). The edge-point
-    circle is kept when the step model cannot be fitted (too few unclipped, contrasted
-    profiles) or moves it by more than max(2 px, 1 % r) beyond the largest start. On a sharp
-    rim one more pass with the lower σ of ``BLUR_RADIUS_QUANTILE`` gives the radius (the
-    centre, edge points and residual stay those of the fit).
-    """
-    if encoding not in ("linear", "display"):
-        raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
-    c = detection.circle
-    unit = max(1.0, RIM_START_FRACTION * c.r)
-    try:
-        widths = rim_blur_widths(_as_float(pixels), c, encoding)
-    except ProcessingError:
-        return detection
-    sigma, radius_sigma = rim_blur(widths, encoding), rim_blur(widths, encoding, for_radius=True)
-    fits = []
-    select = RIM_SELECT_PASSES if len(RIM_STARTS) > 1 else STEP_PASSES
-    choose_line = RIM_LINE and (encoding == "linear" or select == STEP_PASSES)
-    for grow in RIM_STARTS:
-        try:
-            fits.append(refine_rim_step(pixels, Circle(c.cx, c.cy, c.r + grow * unit), encoding=encoding, sigma=sigma,
-                                        rim_line=choose_line, passes=select,
-                                        grid_px=RIM_SELECT_GRID_PX if len(RIM_STARTS) > 1 else STEP_GRID_PX))
-        except ProcessingError:
-            continue
-    limit = max(2.0, 0.01 * c.r) + max(RIM_STARTS) * unit
-    fits = [f for f in fits if np.isfinite([f[0].cx, f[0].cy, f[0].r]).all() and np.isfinite(f[3]["rim_rms_px"])
-            and np.hypot(f[0].cx - c.cx, f[0].cy - c.cy) <= limit and abs(f[0].r - c.r) <= limit]
-    if not fits:
-        return detection
-    support = max(int(np.count_nonzero(f[2])) for f in fits)
-    circle, pts, inl, facts = min((f for f in fits if np.count_nonzero(f[2]) >= RIM_MIN_SUPPORT * support),
-                                  key=lambda f: f[3]["rim_rms_px"])
-    if select < STEP_PASSES:
-        try:
-            circle, pts, inl, facts = refine_rim_step(pixels, circle, encoding=encoding, sigma=sigma, rim_line=RIM_LINE,
-                                                      passes=STEP_PASSES - select, reach=facts["rim_reach_px"])
-        except ProcessingError:
-            pass
-    if radius_sigma < sigma:  # a sharp rim: the radius from the lower σ, the centre kept (see rim_blur)
-        try:
-            sharp = refine_rim_step(pixels, circle, encoding=encoding, sigma=radius_sigma, rim_line=RIM_LINE, passes=1,
-                                    reach=facts["rim_reach_px"])[0]
-            if abs(sharp.r - circle.r) <= limit:
-                circle = Circle(circle.cx, circle.cy, sharp.r)
-        except ProcessingError:
-            pass
-    detection.circle = circle
-    detection.edge_points, detection.inliers = pts, inl
-    detection.residual_rms = facts["rim_rms_px"]
-    detection.rim_sigma_px = facts["rim_sigma_px"]
-    detection.method = detection.method + "+rim-step"
-    return detection

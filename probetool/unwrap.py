@@ -57,7 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from probetool import sphere
-from probetool.ball_detect import Circle
+from probetool.circle_fit import Circle
 from probetool.errors import InputError, ProcessingError
 from probetool.log import info, warn
 

@@ -11,6 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from probetool import ball_detect as bd
+from probetool import circle_fit, radial_profiles, rim_step
+from probetool.circle_fit import Circle
 from probetool.errors import InputError, ProcessingError
 from test_crop_scenes import render_ortho_ball, smooth_noise
 
@@ -26,9 +28,9 @@ def _circle_points(cx, cy, r, n, rng, noise=0.0, arc=2 * np.pi):
 def test_fits_recover_an_exact_circle():
     rng = np.random.default_rng(0)
     pts = _circle_points(12.3, -4.5, 7.8, 50, rng)
-    alg = bd.fit_circle_algebraic(pts)
+    alg = circle_fit.fit_circle_algebraic(pts)
     assert np.allclose([alg.cx, alg.cy, alg.r], [12.3, -4.5, 7.8], atol=1e-9)
-    geo, _ = bd.fit_circle_geometric(pts, bd.Circle(12.0, -4.0, 7.0))
+    geo, _ = circle_fit.fit_circle_geometric(pts, Circle(12.0, -4.0, 7.0))
     assert np.allclose([geo.cx, geo.cy, geo.r], [12.3, -4.5, 7.8], atol=1e-9)
 
 
@@ -37,9 +39,9 @@ def test_geometric_fit_rejects_outliers():
     pts = _circle_points(100.0, 80.0, 50.0, 400, rng, noise=0.1)
     bad = rng.random(len(pts)) < 0.3  # 30 % of the points 3–10 px inside: a reflected ring
     pts[bad] = 100.0 + (pts[bad] - 100.0) * (1.0 - rng.uniform(0.06, 0.2, (bad.sum(), 1)))
-    start = bd.fit_circle_algebraic(pts)
+    start = circle_fit.fit_circle_algebraic(pts)
     assert abs(start.r - 50.0) > 0.5  # the algebraic fit alone is pulled in
-    geo, w = bd.fit_circle_geometric(pts, bd.Circle(100.5, 80.5, 50.5))
+    geo, w = circle_fit.fit_circle_geometric(pts, Circle(100.5, 80.5, 50.5))
     assert abs(geo.r - 50.0) < 0.05 and np.hypot(geo.cx - 100, geo.cy - 80) < 0.05
     assert w[bad].mean() < 0.05
 
@@ -49,8 +51,8 @@ def test_geometric_fit_rejects_outliers():
 def test_geometric_fit_is_scale_invariant(scale, cx, cy, arc):
     rng = np.random.default_rng(2)
     pts = _circle_points(cx * scale, cy * scale, 10.0 * scale, 60, rng, arc=arc)
-    start = bd.Circle(cx * scale + 0.5 * scale, cy * scale, 10.5 * scale)
-    geo, _ = bd.fit_circle_geometric(pts, start, robust=False)
+    start = Circle(cx * scale + 0.5 * scale, cy * scale, 10.5 * scale)
+    geo, _ = circle_fit.fit_circle_geometric(pts, start, robust=False)
     assert np.allclose([geo.cx, geo.cy, geo.r], [cx * scale, cy * scale, 10.0 * scale], rtol=1e-6, atol=1e-6 * scale)
 
 
@@ -62,7 +64,7 @@ def test_ransac_support_counts_the_profiles_a_brute_force_distance_does(r, seed)
     (held 1e-3·tol away here)."""
     rng = np.random.default_rng(seed)
     k, m = 360, 4
-    centre = bd.Circle(rng.uniform(-1e3, 5e3), rng.uniform(-1e3, 5e3), r)
+    centre = Circle(rng.uniform(-1e3, 5e3), rng.uniform(-1e3, 5e3), r)
     tol = max(0.75, 0.003 * r)
     radius = r + rng.uniform(-8.0 * tol, 8.0 * tol, (k, m))
     radius[rng.random((k, m)) < 0.3] = np.nan  # absent candidates
@@ -83,7 +85,7 @@ def test_ransac_support_counts_the_profiles_a_brute_force_distance_does(r, seed)
 def test_degenerate_points_raise():
     pts = np.stack([np.arange(10.0), np.arange(10.0)], axis=1)  # collinear
     with pytest.raises((ProcessingError, np.linalg.LinAlgError)):
-        bd.fit_circle_algebraic(pts)
+        circle_fit.fit_circle_algebraic(pts)
 
 
 # ----------------------------------------------------------------------------- detection
@@ -142,7 +144,7 @@ def test_a_faint_round_patch_does_not_outscore_the_ball():
     canvas = bg * (1 + 0.3 * patch[..., None])
     canvas = canvas * (1 + 0.01 * rng.standard_normal(canvas.shape)).astype(np.float32)
     img = render_ortho_ball(w, h, 480.3, 220.7, 80.2, background=canvas, ss=4)
-    faint = bd.refine_circle(img, bd.Circle(180.5, 200.5, 150.0), step_model=False)
+    faint = bd.refine_circle(img, Circle(180.5, 200.5, 150.0), step_model=False)
     assert 0.2 < faint.contrast < 0.35 and faint.confidence <= faint.inlier_fraction * faint.contrast / 0.43 + 1e-9
     d = bd.detect_ball(img)
     assert np.hypot(d.circle.cx - 480.3, d.circle.cy - 220.7) < 0.5 and abs(d.circle.r - 80.2) < 0.5
@@ -173,15 +175,15 @@ def test_ball_cut_by_the_frame_warns_and_reports(caplog):
 
 def test_refine_from_a_rough_circle():
     img, (cx, cy, r) = _scene(11)
-    d = bd.refine_circle(img, bd.Circle(cx + 3, cy - 2, r * 1.04))
+    d = bd.refine_circle(img, Circle(cx + 3, cy - 2, r * 1.04))
     assert np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.3 and abs(d.circle.r - r) / r < 0.003
 
 
 def test_check_circle_rejects_impossible_circles():
     with pytest.raises(InputError, match="outside"):
-        bd.check_circle(bd.Circle(500, 10, 20), 400, 300)
+        bd.check_circle(Circle(500, 10, 20), 400, 300)
     with pytest.raises(InputError):
-        bd.check_circle(bd.Circle(100, 100, -5), 400, 300)
+        bd.check_circle(Circle(100, 100, -5), 400, 300)
 
 
 def test_extreme_radiance_and_non_finite_pixels():
@@ -223,15 +225,15 @@ def test_debug_overlay_shape_and_range():
 
 
 def _step_profiles_truth(rng, k, sigma, clip=None):
-    t = np.arange(-6.0, 12.0 + 1e-9, bd.STEP_SAMPLE_PX)
+    t = np.arange(-6.0, 12.0 + 1e-9, rim_step.STEP_SAMPLE_PX)
     t0 = rng.uniform(-1.0, 1.0, k)
     level = rng.uniform(0.2, 2.0, k)
     slope = rng.uniform(-0.05, 0.05, k)
     delta = rng.choice([-1.0, 1.0], k) * rng.uniform(0.2, 3.0, k) * level
     beta = rng.uniform(-0.3, 0.3, k) * level
     x = (t0[:, None] - t[None, :]) / sigma
-    p = (level[:, None] + slope[:, None] * (t[None, :] - t0[:, None]) + delta[:, None] * bd._norm_cdf(x)
-         + beta[:, None] * np.sqrt(sigma) * bd._blurred_sqrt(x))
+    p = (level[:, None] + slope[:, None] * (t[None, :] - t0[:, None]) + delta[:, None] * rim_step._norm_cdf(x)
+         + beta[:, None] * np.sqrt(sigma) * rim_step._blurred_sqrt(x))
     w = np.ones_like(p)
     if clip is not None:
         w[p >= clip] = 0.0
@@ -247,7 +249,7 @@ def test_blurred_step_fit_recovers_the_rim_exactly(sigma):
     strong √-ramp can be ambiguous)."""
     rng = np.random.default_rng(int(sigma * 10))
     p, w, t, t0 = _step_profiles_truth(rng, 200, sigma)
-    fit = bd.fit_blurred_steps(p, w, t, sigma, reach=1.5)
+    fit = rim_step.fit_blurred_steps(p, w, t, sigma, reach=1.5)
     ok = np.isfinite(fit["offset"])
     assert ok.mean() > 0.95
     err = np.abs(fit["offset"][ok] - t0[ok])
@@ -258,7 +260,7 @@ def test_blurred_step_fit_censors_clipped_samples():
     """Profiles clipped at 1.0 (a saturated highlight) with the clipped samples weighted 0: still < 0.05 px."""
     rng = np.random.default_rng(9)
     p, w, t, t0 = _step_profiles_truth(rng, 200, 0.8, clip=1.0)
-    fit = bd.fit_blurred_steps(p, w, t, 0.8, reach=1.5)
+    fit = rim_step.fit_blurred_steps(p, w, t, 0.8, reach=1.5)
     ok = np.isfinite(fit["offset"])
     assert ok.mean() > 0.5
     assert np.median(np.abs(fit["offset"][ok] - t0[ok])) < 0.05
@@ -270,8 +272,8 @@ def test_rim_blur_estimate_follows_the_defocus():
     import cv2
 
     img, (cx, cy, r) = _scene(3)
-    sharp = bd.estimate_rim_blur(img, bd.Circle(cx, cy, r))
-    blurred = bd.estimate_rim_blur(cv2.GaussianBlur(img, (0, 0), 1.5), bd.Circle(cx, cy, r))
+    sharp = rim_step.estimate_rim_blur(img, Circle(cx, cy, r))
+    blurred = rim_step.estimate_rim_blur(cv2.GaussianBlur(img, (0, 0), 1.5), Circle(cx, cy, r))
     assert sharp <= 0.78 and blurred >= 1.15
 
 
@@ -333,7 +335,7 @@ def test_a_sharp_rim_takes_its_radius_from_the_lower_blur_quantile(monkeypatch):
         return float(np.median(radius)), [(d.circle.cx, d.circle.cy) for d in out]
 
     with_lower, centres = errors()
-    monkeypatch.setattr(bd, "BLUR_RADIUS_QUANTILE", bd.BLUR_QUANTILE)
+    monkeypatch.setattr(rim_step, "BLUR_RADIUS_QUANTILE", rim_step.BLUR_QUANTILE)
     without, centres_without = errors()
     assert abs(with_lower) <= 0.2 and without < -0.2, (with_lower, without)
     np.testing.assert_allclose(centres, centres_without, atol=1e-9)
@@ -385,7 +387,7 @@ def test_synth_truth_and_detector_share_the_pixel_centre_convention(radius, blur
     convention offset (see docs/benchmarks/crop.md)."""
     cap = _uniform_capture(radius, blur, noise)
     cx, cy, r = cap["truth"]
-    d = bd.refine_circle(cap["hdr"], bd.Circle(cx + 0.4, cy - 0.3, r + 0.5), step_model=False)
+    d = bd.refine_circle(cap["hdr"], Circle(cx + 0.4, cy - 0.3, r + 0.5), step_model=False)
     assert abs(d.circle.r - r) < tol and np.hypot(d.circle.cx - cx, d.circle.cy - cy) < tol
 
 
@@ -397,10 +399,10 @@ def test_display_frames_start_the_rim_step_from_several_circles(radius, blur):
     from one start it stays 3.0–3.8 px inside, beyond its ±1.5 px search)."""
     cap = _uniform_capture(radius, blur, noise=True)
     cx, cy, r = cap["truth"]
-    start = bd.Detection(circle=bd.Circle(cx, cy, r - 3.0), confidence=1.0, residual_rms=0.0, inlier_fraction=1.0,
+    start = bd.Detection(circle=Circle(cx, cy, r - 3.0), confidence=1.0, residual_rms=0.0, inlier_fraction=1.0,
                          contrast=1.0, structure=1.0, frame_fraction=1.0, polarity=0, edge_points=np.zeros((0, 2)),
                          inliers=np.zeros(0, bool))
-    d = bd.apply_rim_step(cap["frame"], start, "display")
+    d = rim_step.apply_rim_step(cap["frame"], start, "display")
     assert "rim-step" in d.method
     assert abs(d.circle.r - r) < 1.0 and np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.3, d.circle
 
@@ -417,8 +419,8 @@ def test_noise_does_not_widen_the_rim_blur_estimate(blur, sigma_max):
     for seed, radius in ((1, 50.0), (2, 150.0)):
         cap = _uniform_capture(radius, blur, noise=True, seed=seed)
         cx, cy, r = cap["truth"]
-        assert bd.estimate_rim_blur(cap["hdr"], bd.Circle(cx, cy, r - 0.4)) <= sigma_max
-        d = bd.refine_circle(cap["hdr"], bd.Circle(cx + 0.4, cy - 0.3, r - 0.8))
+        assert rim_step.estimate_rim_blur(cap["hdr"], Circle(cx, cy, r - 0.4)) <= sigma_max
+        d = bd.refine_circle(cap["hdr"], Circle(cx + 0.4, cy - 0.3, r - 0.8))
         assert abs(d.circle.r - r) < 0.5 and np.hypot(d.circle.cx - cx, d.circle.cy - cy) < 0.2
 
 
@@ -443,7 +445,7 @@ def test_restarts_keep_the_ball_and_never_lower_the_confidence(seed, dx, dr):
     """Restarting a fit (from a rough start) may only replace it by a more confident fit of the
     same ball (centre and radius within 15 % r), by at least RESTART_MARGIN."""
     img, (cx, cy, r) = _scene(seed, rmin=40, rmax=110)
-    fit = bd.refine_circle(img, bd.Circle(cx + dx * r, cy, r * dr), step_model=False)
+    fit = bd.refine_circle(img, Circle(cx + dx * r, cy, r * dr), step_model=False)
     best = bd._best_of_restarts(img, fit)
     assert best.confidence >= fit.confidence
     if best is not fit:
@@ -457,7 +459,7 @@ def test_a_weak_fit_far_off_the_ball_is_restarted_from_wider_shifts(monkeypatch)
     eight directions (``WIDE_RESTARTS``, for fits below ``WIDE_BELOW`` inliers) find the ball
     (0.25 px measured)."""
     img, (cx, cy, r) = _scene(4, rmin=60, rmax=120)
-    fit = bd.refine_circle(img, bd.Circle(cx + 0.12 * r, cy, 1.03 * r), search=max(3.0, 0.06 * r), step_model=False)
+    fit = bd.refine_circle(img, Circle(cx + 0.12 * r, cy, 1.03 * r), search=max(3.0, 0.06 * r), step_model=False)
     assert np.hypot(fit.circle.cx - cx, fit.circle.cy - cy) > 5.0 and fit.inlier_fraction < bd.WIDE_BELOW
     best = bd._best_of_restarts(img, fit)
     assert np.hypot(best.circle.cx - cx, best.circle.cy - cy) < 1.0 and abs(best.circle.r - r) < 1.0
@@ -477,7 +479,7 @@ def test_bright_reach_finds_a_blurred_high_contrast_rim_on_linear_luminance():
     disc = render_ortho_ball(w, h, cx, cy, r, env=lambda d: np.full(d.shape, 0.03), background=np.full((h, w, 3), 3.0),
                              reflectance=1.0)
     img = cv2.GaussianBlur(disc, (0, 0), 1.5)
-    start = bd.Circle(cx + 0.7, cy - 0.4, r - 1.5)
+    start = Circle(cx + 0.7, cy - 0.4, r - 1.5)
 
     def rim_residual(bright_reach):
         e = bd.edge_candidates(img, start, 12.0, 180, 1e-4, bright_reach=bright_reach)
@@ -551,7 +553,7 @@ def test_a_hough_circle_near_one_whose_refinement_wandered_off_is_refined(monkey
     img = render_ortho_ball(320, 240, cx, cy, r, background=0.6 * smooth_noise(240, 320, rng)).astype(np.float32)
     lum_small, log_small, scale, floor = bd.work_image(img, bd.WORK_SIZE)
     assert scale == 1.0
-    wanders, near = bd.Circle(168.3, 118.6, 49.9), bd.Circle(172.3, 118.6, 53.0)
+    wanders, near = Circle(168.3, 118.6, 49.9), Circle(172.3, 118.6, 53.0)
     assert bd._near(near, wanders)
 
     def on_ball(d):
@@ -567,7 +569,7 @@ def test_a_hough_circle_near_one_whose_refinement_wandered_off_is_refined(monkey
     ranked = bd.rank_candidates(lum_small, log_small, floor, 8.0, 130.0)
     assert len(ranked) == 2 and on_ball(ranked[1]) and ranked[1].confidence > 0.9
     # One whose refinement stays put still hides its duplicates (no refinement twice over).
-    ball, twin = bd.Circle(cx, cy, r), bd.Circle(cx + 2.0, cy, r + 2.0)
+    ball, twin = Circle(cx, cy, r), Circle(cx + 2.0, cy, r + 2.0)
     monkeypatch.setattr(bd, "hough_candidates", hough(ball, twin))
     assert len(bd.rank_candidates(lum_small, log_small, floor, 8.0, 130.0)) == 1
 
@@ -576,7 +578,7 @@ def test_the_outer_probe_keeps_a_ball_with_nothing_round_outside_it():
     """On the textured scenes the probe finds no well-supported enclosing circle: the fit is kept as is."""
     for seed in range(3):
         img, (cx, cy, r) = _scene(seed)
-        fit = bd.refine_circle(img, bd.Circle(cx, cy, r), step_model=False)
+        fit = bd.refine_circle(img, Circle(cx, cy, r), step_model=False)
         assert bd._outer_circle(img, fit) is fit
 
 
@@ -648,12 +650,12 @@ def test_full_resolution_stages_read_a_luminance_region_only():
     w, h, cx, cy, r = 1600, 1200, 1012.6, 530.3, 210.4
     img = render_ortho_ball(w, h, cx, cy, r, background=smooth_noise(h, w, rng), ss=4)
     rgb = bd.detect_ball(img)
-    grey = bd.detect_ball(bd.luminance(img))
+    grey = bd.detect_ball(radial_profiles.luminance(img))
     assert np.allclose(rgb.circle.as_list(), grey.circle.as_list(), atol=0.05)
     assert np.hypot(rgb.circle.cx - cx, rgb.circle.cy - cy) < 0.3 and abs(rgb.circle.r - r) < 0.3
-    region, x0, y0 = bd.luminance_region(img, bd.Circle(cx, cy, r))
+    region, x0, y0 = bd.luminance_region(img, Circle(cx, cy, r))
     assert region.ndim == 2 and x0 > 0 and y0 > 0 and region.shape[0] < h
-    np.testing.assert_allclose(region[5, 7], bd.luminance(img[y0 + 5:y0 + 6, x0 + 7:x0 + 8])[0, 0], rtol=1e-6)
+    np.testing.assert_allclose(region[5, 7], radial_profiles.luminance(img[y0 + 5:y0 + 6, x0 + 7:x0 + 8])[0, 0], rtol=1e-6)
 
 
 # ----------------------------------------------------------------------------- rim line, frame border
@@ -669,11 +671,11 @@ def test_rim_line_recovers_both_camera_limits(alpha, offset):
     rim = alpha * bg + offset + rng.normal(0.0, 0.003, 200)
     bad = rng.random(200) < 0.25
     rim[bad] = rng.uniform(0.0, 3.0, bad.sum())
-    fitted = bd.fit_rim_line(bg, rim)
+    fitted = rim_step.fit_rim_line(bg, rim)
     assert fitted is not None
     assert abs(fitted[0] - alpha) < 0.01 and abs(fitted[1] - offset) < 0.01, fitted
-    assert bd.fit_rim_line(bg[:8], rim[:8]) is None
-    assert bd.fit_rim_line(np.ones(50), rim[:50]) is None
+    assert rim_step.fit_rim_line(bg[:8], rim[:8]) is None
+    assert rim_step.fit_rim_line(np.ones(50), rim[:50]) is None
 
 
 def test_rim_line_resolves_the_step_against_a_steep_reflection():
@@ -683,17 +685,17 @@ def test_rim_line_resolves_the_step_against_a_steep_reflection():
     the line's median error ≤ 0.5 × the free fit's and ≤ 0.15 px (measured 0.10 vs 0.44 px)."""
     rng = np.random.default_rng(12)
     k, sigma = 300, 1.5
-    t = np.arange(-6.0, 12.0 + 1e-9, bd.STEP_SAMPLE_PX)
+    t = np.arange(-6.0, 12.0 + 1e-9, rim_step.STEP_SAMPLE_PX)
     t0 = rng.uniform(-1.0, 1.0, k)
     level = rng.uniform(0.2, 2.0, k)
     delta = (0.65 - 1.0) * level
     beta = rng.uniform(-3.0, 3.0, k) * np.abs(delta)
     x = (t0[:, None] - t[None, :]) / sigma
-    p = level[:, None] + delta[:, None] * bd._norm_cdf(x) + beta[:, None] * np.sqrt(sigma) * bd._blurred_sqrt(x)
+    p = level[:, None] + delta[:, None] * rim_step._norm_cdf(x) + beta[:, None] * np.sqrt(sigma) * rim_step._blurred_sqrt(x)
     p = p + rng.normal(0.0, 0.01, p.shape) * level[:, None]
     w = np.ones_like(p)
-    free = bd.fit_blurred_steps(p, w, t, sigma, reach=2.0)
-    line = bd.fit_blurred_steps(p, w, t, sigma, reach=2.0, rim_line=(0.65, 0.0))
+    free = rim_step.fit_blurred_steps(p, w, t, sigma, reach=2.0)
+    line = rim_step.fit_blurred_steps(p, w, t, sigma, reach=2.0, rim_line=(0.65, 0.0))
     err_free = np.nanmedian(np.abs(free["offset"] - t0))
     err_line = np.nanmedian(np.abs(line["offset"] - t0))
     assert np.isfinite(line["offset"]).mean() > 0.9
@@ -712,7 +714,7 @@ def test_rim_line_on_8bit_frames_whose_background_is_clipped_on_one_side():
     from probetool.color import srgb_encode
 
     w, h, r, cx, cy = 360, 300, 90.0, 181.3, 148.6
-    start = bd.Circle(cx + 0.3, cy - 0.2, r - 0.5)
+    start = Circle(cx + 0.3, cy - 0.2, r - 0.5)
     errors = {True: [], False: []}
     for seed in range(4):
         rng = np.random.default_rng(seed)
@@ -722,7 +724,7 @@ def test_rim_line_on_8bit_frames_whose_background_is_clipped_on_one_side():
         img = img * (1 + 0.01 * rng.standard_normal(img.shape)).astype(np.float32)
         frame = (np.rint(srgb_encode(np.clip(img, 0, 1)) * 255) / 255).astype(np.float32)
         for line in (True, False):
-            c, _, _, facts = bd.refine_rim_step(frame, start, encoding="display", rim_line=None if line else False)
+            c, _, _, facts = rim_step.refine_rim_step(frame, start, encoding="display", rim_line=None if line else False)
             assert (facts["rim_line"] is not None) == line
             errors[line].append((abs(c.r - r), np.hypot(c.cx - cx, c.cy - cy)))
     with_line, free = np.array(errors[True]), np.array(errors[False])
@@ -738,8 +740,8 @@ def test_edge_profiles_that_leave_the_frame_are_searched_inside_it():
     w, h, r = 400, 300, 120.0
     cx, cy = 200.3, h - r - 3.0
     img = render_ortho_ball(w, h, cx, cy, r, background=smooth_noise(h, w, rng), ss=4)
-    lum = bd.luminance(img)
-    e = bd.edge_candidates(lum, bd.Circle(cx, cy, r), 20.0, 720, bd._log_floor(lum))
+    lum = radial_profiles.luminance(img)
+    e = bd.edge_candidates(lum, Circle(cx, cy, r), 20.0, 720, bd._log_floor(lum))
     down = np.sin(e["angles"]) > 0.99  # within 8° of straight down, toward the edge
     assert down.sum() >= 10
     best = np.nanmin(np.abs(e["radius"][down] - r), axis=1)

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from probetool import sphere, unwrap
-from probetool.ball_detect import Circle
+from probetool.circle_fit import Circle
 from probetool.errors import InputError, ProcessingError
 from test_crop_scenes import analytic_env, render_ortho_ball, render_perspective_ball
 

@@ -287,6 +287,8 @@ def truth_check(cases: list[dict]) -> list[str]:
     whether a locator is biased on a pure step; (2) the textured captures refined from their
     *exact* circle tell how far the visible rim sits from the true silhouette."""
     from probetool import ball_detect as bd
+    from probetool import rim_step
+    from probetool.circle_fit import Circle
     from probetool.errors import ProcessingError
 
     lines = ["| capture | start | locator | radius err (px) | centre err (px) |", "|---|---|---|---:|---:|"]
@@ -296,9 +298,9 @@ def truth_check(cases: list[dict]) -> list[str]:
             cap = make_capture(env, np.random.default_rng(1), width=480, height=360, radius=radius, blur_px=blur,
                                noise=noise)
             cx, cy, r = cap["truth"]
-            start = bd.Circle(cx + 0.4, cy - 0.3, r + 0.5)
+            start = Circle(cx + 0.4, cy - 0.3, r + 0.5)
             edges = bd.refine_circle(cap["hdr"], start, step_model=False).circle
-            step = bd.refine_rim_step(cap["hdr"], start)[0]
+            step = rim_step.refine_rim_step(cap["hdr"], start)[0]
             for name, c in (("edge points", edges), ("rim-step model", step)):
                 lines.append(f"| uniform environment{', with the benchmark noise' if noise else ''}, r = {radius:.0f} px, "
                              f"blur {blur} px | truth + (0.4, −0.3, +0.5) px | "
@@ -309,9 +311,9 @@ def truth_check(cases: list[dict]) -> list[str]:
             cx, cy, r = case["capture"]["truth"]
             try:
                 if step_model:
-                    c = bd.refine_rim_step(case["capture"]["hdr"], bd.Circle(cx, cy, r))[0]
+                    c = rim_step.refine_rim_step(case["capture"]["hdr"], Circle(cx, cy, r))[0]
                 else:
-                    c = bd.refine_circle(case["capture"]["hdr"], bd.Circle(cx, cy, r), step_model=False).circle
+                    c = bd.refine_circle(case["capture"]["hdr"], Circle(cx, cy, r), step_model=False).circle
             except ProcessingError:
                 continue
             signed.append(100.0 * (c.r - r) / r)
@@ -556,7 +558,7 @@ def _timing_24mp(quick: bool) -> dict:
 def unwrap_error(env: np.ndarray, cap: dict, model: str, size: int = 256) -> dict:
     """Relative RMSE of the unwrapped map against the environment seen in each texel's direction."""
     from probetool import sphere, unwrap
-    from probetool.ball_detect import Circle
+    from probetool.circle_fit import Circle
     from probetool.sampling import sample_latlong
 
     cam, ball = cap["camera"], cap["ball"]

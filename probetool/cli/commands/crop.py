@@ -184,11 +184,12 @@ def _detect(image, circle_values, no_refine):
     import numpy as np
 
     from probetool import ball_detect
+    from probetool.circle_fit import Circle
 
     encoding = "display" if image.metadata.get("encoding") == "display" else "linear"
     if circle_values is None:
         return ball_detect.detect_ball(image.rgb(), encoding=encoding)
-    circle = ball_detect.Circle(*circle_values)
+    circle = Circle(*circle_values)
     ball_detect.check_circle(circle, image.width, image.height)
     if no_refine:
         return ball_detect.Detection(circle=circle, confidence=1.0, residual_rms=0.0, inlier_fraction=1.0, contrast=0.0,
