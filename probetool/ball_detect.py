@@ -67,7 +67,7 @@ profile's strongest derivative instead of a tenth fixes it but raises the median
 error by 0.06 px and the size-range p95 by 0.37 px). The detector is also sensitive to tiny
 changes of the image on a few captures: relative perturbations of 1e-6 move about 15 of the 98 HDR
 benchmark captures by more than 0.05 px, one by 1–2 px (discrete choices: which profiles set
-the blur estimate, the rim line's least-median start, the best of the rim-step starts;
+the blur estimate and the rim line, the best of the rim-step starts;
 measured in the benchmark), so per-capture differences of a few tenths of a pixel between
 two versions of the detector can be noise rather than a change in accuracy.
 

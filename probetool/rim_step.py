@@ -121,6 +121,10 @@ Used on 8-bit display frames too: over the 98 benchmark frames the centre error 
 :func:`apply_rim_step` wins back. Fitting the line through unclipped profiles only was
 tried and left out (16 frames better, 10 worse)."""
 
+RIM_LINE_START_POINTS = 1000
+"""The repeated-median start of :func:`fit_rim_line` uses at most this many points (every k-th):
+it costs m² (the profiles of a ball are at most ``STEP_MAX_PROFILES``)."""
+
 STEP_INSIDE = (0.5, 0.5)
 """The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
 
@@ -360,8 +364,19 @@ def estimate_rim_blur(pixels: np.ndarray, circle: Circle, encoding: str = "linea
 
 def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) -> tuple[float, float] | None:
     """The line rim = α·background + g₀ through the per-profile (background, rim value) pairs
-    of a free step fit: least median of squares over point pairs, then Tukey-weighted least
-    squares; None when it is undetermined.
+    of a free step fit: Siegel's repeated median (α the median over points of the median slope
+    to every other point, g₀ the median intercept; A. F. Siegel, "Robust regression using
+    repeated medians", Biometrika 69(1), 1982), then Tukey-weighted least squares; None when it
+    is undetermined.
+
+    The repeated median resists up to half the points being outliers, as the least median of
+    squares over 400 random point pairs that it replaced did, but it draws nothing at random
+    and moves continuously with its data. Over the 98 benchmark captures: HDR centre error
+    0.170 / 1.054 → 0.161 / 1.006 px (median / p95), radius 0.088 → 0.085 % at the median;
+    8-bit centre 0.210 → 0.225 px at the median, radius 0.113 → 0.105 %; HDR captures moved
+    by more than 0.05 px by 1e-6 relative noise 16 → 13, the largest move 1.8 → 1.0 px
+    (benchmark, 2026-12). Where the pairs fall in two clusters, which line wins still depends
+    on which profiles the free fits keep.
 
     Physics: a mirror sphere's rim reflects the grazing ray, which continues past the
     ball. Seen from a finite distance it is the direction of the background just beside
@@ -373,18 +388,21 @@ def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) 
     x, y = np.asarray(background, np.float64), np.asarray(rim, np.float64)
     ok = np.isfinite(x) & np.isfinite(y)
     x, y = x[ok], y[ok]
-    if x.size < 12 or not np.ptp(x) > 0:
+    n = x.size
+    if n < 12 or not np.ptp(x) > 0:
         return None
-    # Start: least median of squares over lines through random pairs (robust to half outliers).
-    i, j = np.random.default_rng(0).integers(0, x.size, size=(2, 400))
-    pairs = np.abs(x[i] - x[j]) > 1e-12 * np.ptp(x)
-    if not pairs.any():
+    pick = slice(None, None, -(-n // RIM_LINE_START_POINTS))  # the start from at most that many points
+    xs, ys = x[pick], y[pick]
+    m = xs.size
+    others = ~np.eye(m, dtype=bool)  # the slope from each point to every other point: m × (m − 1)
+    dx = (xs[None, :] - xs[:, None])[others].reshape(m, m - 1)
+    dy = (ys[None, :] - ys[:, None])[others].reshape(m, m - 1)
+    vertical = np.abs(dx) <= 1e-12 * np.ptp(x)
+    slopes = np.where(vertical, np.copysign(np.inf, dy), dy / np.where(vertical, 1.0, dx))
+    alpha = float(np.median(np.median(slopes, axis=1)))
+    if not np.isfinite(alpha):
         return None
-    i, j = i[pairs], j[pairs]
-    slopes = (y[i] - y[j]) / (x[i] - x[j])
-    offsets = y[i] - slopes * x[i]
-    k = np.argmin(np.median((y[None, :] - slopes[:, None] * x[None, :] - offsets[:, None]) ** 2, axis=1))
-    alpha, offset = float(slopes[k]), float(offsets[k])
+    offset = float(np.median(ys - alpha * xs))
     for _ in range(iterations):
         res = y - (alpha * x + offset)
         scale = max(mad_scale(res), 1e-12 * max(np.abs(y).max(), 1e-30))

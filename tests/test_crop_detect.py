@@ -678,6 +678,27 @@ def test_rim_line_recovers_both_camera_limits(alpha, offset):
     assert rim_step.fit_rim_line(np.ones(50), rim[:50]) is None
 
 
+@settings(max_examples=60, deadline=None)
+@given(alpha=st.floats(-1.0, 3.0), offset=st.floats(-0.5, 0.5), n=st.integers(20, 2500),
+       outliers=st.floats(0.0, 0.4), seed=st.integers(0, 2**32 - 1))
+def test_rim_line_start_resists_outliers_at_any_size(alpha, offset, n, outliers, seed):
+    """The repeated-median start: exact inliers (some sharing a background value) and up to
+    40 % outliers far off the line, 20 to 2500 points (above RIM_LINE_START_POINTS the start
+    reads every k-th), at least 12 inliers (fewer: undetermined by rule): α and g₀ recovered
+    to 1e-6 of the data's scale."""
+    rng = np.random.default_rng(seed)
+    bg = np.round(rng.uniform(0.05, 2.0, n), 2)  # rounded: ties in the background
+    rim = alpha * bg + offset
+    bad = rng.permutation(n)[: int(outliers * n)]
+    rim[bad] += rng.choice([-1.0, 1.0], bad.size) * rng.uniform(5.0, 50.0, bad.size)
+    if np.ptp(bg[np.setdiff1d(np.arange(n), bad)]) == 0:
+        return  # the inliers alone do not determine a line
+    fitted = rim_step.fit_rim_line(bg, rim)
+    assert fitted is not None
+    scale = 1.0 + abs(alpha) + abs(offset)
+    assert abs(fitted[0] - alpha) <= 1e-6 * scale and abs(fitted[1] - offset) <= 1e-6 * scale, fitted
+
+
 def test_rim_line_resolves_the_step_against_a_steep_reflection():
     """Profiles whose rim value obeys one line (rim = 0.65·background) but whose reflection just
     inside climbs steeply (√-ramp up to 3× the step) under noise and 1.5 px blur: a free step

@@ -460,7 +460,7 @@ def run(quick: bool, out_dir: Path) -> str:
               f"multiplied by 1 + {stability['relative']:g}·N(0, 1) per sample. The centre moves by "
               f"{stability['median']:.4f} px at the median, {stability['p90']:.3f} px at p90 and {stability['max']:.3f} px "
               f"at most; {stability['moved']} captures move by more than 0.05 px (discrete choices inside the "
-              "detector: which profiles set the blur estimate, the rim line's start, the best of the rim-step "
+              "detector: which profiles set the blur estimate and the rim line, the best of the rim-step "
               "starts). Per-capture differences of that size between two versions of the detector are not "
               "evidence either way.", ""]
     lines += [f"24 MP frame (6000×4000, ball r = {big['r']:.0f} px): detection {big['seconds']:.3f} s wall, "
