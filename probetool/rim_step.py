@@ -391,8 +391,8 @@ def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) 
     n = x.size
     if n < 12 or not np.ptp(x) > 0:
         return None
-    pick = slice(None, None, -(-n // RIM_LINE_START_POINTS))  # the start from at most that many points
-    xs, ys = x[pick], y[pick]
+    stride = int(np.ceil(n / RIM_LINE_START_POINTS))
+    xs, ys = x[::stride], y[::stride]
     m = xs.size
     others = ~np.eye(m, dtype=bool)  # the slope from each point to every other point: m × (m − 1)
     dx = (xs[None, :] - xs[:, None])[others].reshape(m, m - 1)
