@@ -296,9 +296,9 @@ def _synth_captures(n, seed=5):
 
 def test_rim_step_model_on_synth_captures():
     """``synth`` captures (480×360, r 40…140 px, blur σ 0 / 0.7 / 1.5 px, noise), detection on the
-    unclipped HDR frame. Stated tolerances (measured 0.17 px and 0.32 %, with the blur taken
-    from the sharpest quarter of the profiles; 0.28 px and 0.47 % from their median; edge
-    points alone 0.45 px): median centre error ≤ 0.25 px and no worse than the edge points
+    unclipped HDR frame. Stated tolerances (measured 0.12 px and 0.19 %, with the blur taken
+    from the sharpest quarter of the profiles; 0.21 px and 0.24 % from their median; edge
+    points alone 0.44 px): median centre error ≤ 0.25 px and no worse than the edge points
     alone (the previous method); median radius error ≤ 0.45 %."""
     centre, centre_edges, radius = [], [], []
     for cap in _synth_captures(9):
@@ -315,11 +315,11 @@ def test_rim_step_model_on_synth_captures():
 
 
 def test_a_sharp_rim_takes_its_radius_from_the_lower_blur_quantile(monkeypatch):
-    """Eight HDR ``synth`` captures at 0.7 px defocus (480×360, r 50…140 px): the quarter quantile
+    """Twelve HDR ``synth`` captures at 0.7 px defocus (480×360, r 50…140 px): the quarter quantile
     of the profile widths overstates σ on a sharp rim, which puts every profile's rim inward.
-    Stated tolerances (measured: signed median radius error −0.135 % with the radius from
-    BLUR_RADIUS_QUANTILE, −0.259 % from the quarter quantile; centre unchanged, 0.291 px):
-    within ±0.2 % with it, below −0.2 % without, and the same centres."""
+    Stated tolerances (measured: signed median radius error −0.116 % with the radius from
+    BLUR_RADIUS_QUANTILE, −0.234 % from the quarter quantile; the first eight captures alone
+    −0.186 and −0.267 %): within ±0.2 % with it, below −0.2 % without, and the same centres."""
     from probetool.bench import crop as bench_crop
 
     if not bench_crop._data_root().exists():
@@ -327,7 +327,7 @@ def test_a_sharp_rim_takes_its_radius_from_the_lower_blur_quantile(monkeypatch):
     envs = bench_crop.environments()
     rng = np.random.default_rng(11)
     caps = [bench_crop.make_capture(envs[k % len(envs)][1], rng, width=480, height=360, blur_px=0.7,
-                                    radius=rng.uniform(50, 140)) for k in range(8)]
+                                    radius=rng.uniform(50, 140)) for k in range(12)]
 
     def errors():
         out = [bd.detect_ball(cap["hdr"]) for cap in caps]
@@ -343,9 +343,9 @@ def test_a_sharp_rim_takes_its_radius_from_the_lower_blur_quantile(monkeypatch):
 
 def test_display_encoded_frames_and_bad_encoding():
     """The same captures as 8-bit sRGB frames (14–21 % of the pixels clipped), decoded before the
-    step fit with the clipped samples censored. Stated tolerances (measured 0.23 px and 0.48 %;
-    0.57 px and 0.73 % with the blur from the median profile; edge points alone 1.38 px and
-    0.59 %): median centre error ≤ 0.7 px and no worse than the edge points alone, median
+    step fit with the clipped samples censored. Stated tolerances (measured 0.23 px and 0.47 %;
+    0.23 px and 0.33 % with the blur from the median profile; edge points alone 1.42 px and
+    0.92 %): median centre error ≤ 0.7 px and no worse than the edge points alone, median
     radius error ≤ 0.5 %. (Nine small frames: on three other seeds of 12 captures the medians
     were 0.8–1.7 px and 0.95–1.01 % with the median-profile blur.) Unknown encodings are refused."""
     centre, centre_edges, radius = [], [], []
@@ -395,7 +395,7 @@ def test_synth_truth_and_detector_share_the_pixel_centre_convention(radius, blur
 def test_display_frames_start_the_rim_step_from_several_circles(radius, blur):
     """An 8-bit frame (uniform environment, noise, background unclipped) whose edge-point
     circle sits 3 px inside the rim: the rim-step model, started from that circle grown by
-    each of ``RIM_STARTS``, reaches the rim to within 1 px (measured 0.51 and 0.50 px inside;
+    each of ``RIM_STARTS``, reaches the rim to within 1 px (measured 0.47 and 0.53 px inside;
     from one start it stays 3.0–3.8 px inside, beyond its ±1.5 px search)."""
     cap = _uniform_capture(radius, blur, noise=True)
     cx, cy, r = cap["truth"]
@@ -773,7 +773,7 @@ def test_edge_profiles_that_leave_the_frame_are_searched_inside_it():
 def test_large_blurred_ball_next_to_the_frame_edge():
     """A 870 px ball 5 px from the frame's edge with 1.5 px of defocus in a real environment
     (the ``sizes`` benchmark capture that the whole-profile rule lost: 40 px off): centre
-    within 1 px and radius within 0.5 % (measured 0.2 px, 0.3 %)."""
+    within 1 px and radius within 0.5 % (measured 0.24 px, 0.12 %)."""
     from probetool.bench import crop as bench_crop
 
     if not bench_crop._data_root().exists():
