@@ -69,3 +69,26 @@ def test_crop_conditions_table_splits_by_blur_and_size_and_counts_the_targets_me
     assert rows["8-bit frame", "blur 1.5 px, r ≥ 150 px (2)"].endswith("| 0 | 0 | 4 of 4 |")
     assert rows["8-bit frame", "all (16)"].endswith("| 4 | 4 | 2 of 4 |")  # medians in, p95s out
     assert np.isfinite(float(rows["8-bit frame", "all (16)"].split("|")[3]))
+
+
+def test_bootstrap_intervals_cover_the_true_statistics():
+    """Percentile-bootstrap 90 % intervals of the median and p95, over 200 samples of 100
+    exponential draws: they hold the population's values (ln 2 and ln 20) about 90 % of the
+    time (stated: 80–97 %; the percentile bootstrap under-covers a tail quantile a little), and
+    always the sample's own; on constant errors they shrink to the constant; misses (inf) push
+    the upper end of the p95 to inf."""
+    import numpy as np
+
+    from probetool.bench.crop import bootstrap_intervals
+
+    rng = np.random.default_rng(3)
+    hits = np.zeros(2)
+    for _ in range(200):
+        draws = rng.exponential(1.0, 100)
+        (m_lo, m_hi), (p_lo, p_hi) = bootstrap_intervals(draws, resamples=500, seed=int(rng.integers(1 << 30)))
+        hits += [m_lo <= np.log(2.0) <= m_hi, p_lo <= np.log(20.0) <= p_hi]
+        assert m_lo <= np.median(draws) <= m_hi and p_lo <= np.percentile(draws, 95) <= p_hi
+    assert np.all((hits / 200 >= 0.8) & (hits / 200 <= 0.97)), hits / 200
+    assert bootstrap_intervals(np.full(50, 0.3)) == ((0.3, 0.3), (0.3, 0.3))
+    with_misses = np.concatenate([np.full(90, 0.2), np.full(10, np.inf)])
+    assert bootstrap_intervals(with_misses)[1][1] == np.inf and bootstrap_intervals(with_misses)[0][1] == 0.2

@@ -371,6 +371,39 @@ def _conditions_table(groups: list[tuple[list[dict], dict]], names: tuple[str, s
     return lines
 
 
+def bootstrap_intervals(errors: np.ndarray, resamples: int = 2000, level: float = 0.9,
+                        seed: int = 0) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``level`` intervals of the median and the 95th percentile of ``errors`` by the percentile
+    bootstrap over its entries (Efron & Tibshirani, *An Introduction to the Bootstrap*, 1993,
+    ch. 13): how far the table's statistics could move with another draw of as many captures."""
+    errors = np.asarray(errors, float)
+    picks = errors[np.random.default_rng(seed).integers(0, errors.size, (resamples, errors.size))]
+    with np.errstate(invalid="ignore"):  # resamples with misses: inf − inf
+        stats = np.stack([np.median(picks, axis=1), np.percentile(picks, 95, axis=1)])
+        stats = np.where(np.isnan(stats), np.inf, stats)
+        tails = 50.0 * (1.0 - level)
+        low, high = np.percentile(stats, [tails, 100.0 - tails], axis=1)
+    low, high = (np.where(np.isnan(v), np.inf, v) for v in (low, high))
+    return (float(low[0]), float(high[0])), (float(low[1]), float(high[1]))
+
+
+def _pooled_uncertainty(groups: list[tuple[list[dict], dict]], names: tuple[str, str]) -> str:
+    """The sampling uncertainty of the "all" rows of :func:`_conditions_table`, as a sentence."""
+    parts = []
+    for n in names:
+        arr = np.asarray([row for _, rows in groups for row in rows[n]])
+        items = []
+        for column, unit, what in ((0, "px", "centre"), (1, "%", "radius")):
+            (m_lo, m_hi), (p_lo, p_hi) = bootstrap_intervals(arr[:, column])
+            median, p95 = _stats(arr[:, column])
+            items.append(f"{what} median {median:.3f} [{m_lo:.3f}, {m_hi:.3f}] {unit}, "
+                         f"p95 {p95:.2f} [{p_lo:.2f}, {p_hi:.2f}] {unit}")
+        parts.append(f"{n.removeprefix('probetool, ')}: " + "; ".join(items))
+    return ("Sampling uncertainty of the pooled rows (percentile bootstrap over the captures, 2000 resamples, "
+            "90 % intervals): " + "; ".join(parts) + ". A target is clearly met or missed only where its interval "
+            "lies wholly on one side of it.")
+
+
 def _errors(found, cx: float, cy: float, r: float, seconds: float) -> tuple[float, float, float]:
     if found is None:
         return np.inf, np.inf, seconds
@@ -429,7 +462,9 @@ def run(quick: bool, out_dir: Path) -> str:
     total = len(cases) + len(size_cases) + len(persp_cases)
     lines += ["", f"All {total} captures of the three sets above by condition (blur as rendered, before the pixel "
               "footprint; the last column counts the four targets met).", ""]
-    lines += _conditions_table([(cases, rows), (size_cases, size_rows), (persp_cases, persp_rows)], names[:2])
+    pooled = [(cases, rows), (size_cases, size_rows), (persp_cases, persp_rows)]
+    lines += _conditions_table(pooled, names[:2])
+    lines += ["", _pooled_uncertainty(pooled, names[:2])]
     ratio = summary[names[0]][2] / max(summary[names[2]][2], 1e-9)
     lines += ["", f"Speed ratio probetool / OpenCV Hough (median time, same run): {ratio:.2f}×. "
               f"Targets: centre ≤ {TARGETS[0]:g} px and radius ≤ {TARGETS[2]:g} % at the median, "
