@@ -70,6 +70,12 @@ def fit_circle_geometric(points: np.ndarray, start: Circle, weights: np.ndarray 
     mode-seeking — it stays on the tight cluster of rim points near ``start`` instead of
     being dragged by a diffuse minority of inner edges.
 
+    With the scale re-estimated every iteration the fit does not always converge in
+    ``iterations`` (some cycle), but converging it did not help the rim-step circles: half
+    steps after the tenth of 60 iterations gave HDR centre 0.161 / 1.006 → 0.175 / 1.128 px
+    (median / p95) and 8-bit 0.225 / 1.558 → 0.245 / 1.761 px, as freezing the scale early
+    did (benchmark, 2026-12).
+
     Returns the circle and the final per-point robust weights (0 for rejected points).
     """
     x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)

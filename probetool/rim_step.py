@@ -27,6 +27,24 @@ ends 1.09 px too large; the largest HDR radius errors). Searching ±3 px instead
 each profile's rim in the blur estimate makes σ independent of the start but overstates it by
 the reflected rings (ortho radius p95 1.59 → 1.16 %, median centre error 0.16 → 0.21 px;
 benchmark, 2026-12).
+
+At 1.5 px defocus the largest errors are the model's, not the search's: on the five worst HDR
+benchmark captures the detected circle explains the pixels better than the true one (the sum
+over 360 profiles of log SSE(step model) / SSE(line only), taken at the circle, is lower by
+160–300), and on four of them the refinement started on the true circle ends 0.7–1.7 px
+from it for every σ from 1.15 to 1.7 px. Two mechanisms were seen. (1) Orthographic captures:
+from the true circle, the profiles of orthographic #14 put the rim 1–2 px inside at the
+bottom and 0.5–1.5 px outside at the top. The rim reflects the one direction straight behind
+the ball, and where a horizon passes through it the reflection just inside the rim is sky
+above and ground below — not what a per-profile level + β·√depth describes once a blur of
+1.5 px mixes in the first 3–4 px.
+(2) Dark-on-dark rims seen in perspective: the rim itself is a sliver about R·background,
+darker than the background, lying just outside a brighter reflected ring; the rim line, fitted
+through free steps that mostly lock onto the ring, predicts a step of the wrong sign there, and
+the rim is placed on the ring 1–1.5 px inside (perspective capture #3, left side). A line
+forced through the origin (rim = α·background, the perspective limit) fixes that capture
+(0.66 → 0.10 px) but not the set (perspective centre p95 HDR 1.05 → 1.10 px, 8-bit 1.10 →
+0.92 px; HDR #9 0.81 → 1.81 px; benchmark, 2026-12).
 """
 
 from __future__ import annotations
@@ -95,7 +113,9 @@ BLUR_WINDOW = (-0.5, 6.0)
 
 STEP_SQRT = True
 """Model the reflection just inside the rim as level + β·√depth (a sphere's reflection angle
-changes as √depth near its rim), blurred like the step."""
+changes as √depth near its rim), blurred like the step. A further term γ·depth (blurred ramp)
+was worse: HDR centre 0.161 / 1.006 → 0.236 / 1.061 px (median / p95), radius p95 0.96 →
+1.32 % (benchmark, 2026-12)."""
 
 RIM_STARTS = (0.0, 1.0, 2.0, 3.0, 4.0)
 """Starts of the rim-step refinement: the edge-point radius grown by these × max(1 px, 0.4 % r)."""
@@ -126,7 +146,10 @@ RIM_LINE_START_POINTS = 1000
 it costs m² (the profiles of a ball are at most ``STEP_MAX_PROFILES``)."""
 
 STEP_INSIDE = (0.5, 0.5)
-"""The step model's window reaches a + b·σ pixels inside the rim hypothesis."""
+"""The step model's window reaches a + b·σ pixels inside the rim hypothesis. Over the 98 HDR
+benchmark captures (centre error median / p95, px) this gives 0.161 / 1.006; (0.5, 1.0) gave
+0.200 / 1.059, (1.0, 0.5) 0.242 / 1.106, (0.25, 0.5) 0.196 / 1.167 and (0.5, 0.25)
+0.183 / 1.074 (benchmark, 2026-12)."""
 
 DISPLAY_CLIP = 1.0 - 0.5 / 255.0
 """Display-encoded values at or above this are clipped highlights: excluded from the fit."""
@@ -201,7 +224,11 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     unlike the residual alone, does not prefer windows lying wholly on the smooth
     background — refined by a parabola through the three best grid values. ``window``
     overrides the window; ``grid_px`` is the spacing of the t₀ grid. ``weights`` (K×S) are 0 for clipped or out-of-frame samples, so
-    clipped highlights are censored, not fitted.
+    clipped highlights are censored, not fitted. Two alternatives were measured worse over the
+    98 benchmark captures (centre error median / p95, px; 2026-12): requiring four unclipped
+    samples beyond t₀ + σ (8-bit 0.225 / 1.558 → 0.243 / 1.635), and taking the outermost
+    local optimum within 0.5 of the best log score instead of the best (HDR 0.161 / 1.006 →
+    0.242 / 1.151, 8-bit → 0.258 / 2.033).
 
     ``rim_line`` = (α, g₀) replaces the free step by the ball's rim value α·aₖ + g₀
     (:func:`fit_rim_line`): Δₖ = (α − 1)·aₖ + g₀, one fewer unknown per profile, so that
@@ -369,6 +396,11 @@ def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) 
     repeated medians", Biometrika 69(1), 1982), then Tukey-weighted least squares; None when it
     is undetermined.
 
+    One line for the ball, not a rim value per profile: letting each profile's rim value
+    follow a running median (9 or 31 profiles) of the line's residuals was worse (HDR centre
+    0.161 / 1.006 → 0.215 / 1.449 and 0.233 / 1.321 px, median / p95; benchmark, 2026-12):
+    the free steps' rim values are biased by the reflection just inside.
+
     The repeated median resists up to half the points being outliers, as the least median of
     squares over 400 random point pairs that it replaced did, but it draws nothing at random
     and moves continuously with its data. Over the 98 benchmark captures: HDR centre error
@@ -432,6 +464,11 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
     (:func:`fit_rim_line`) and locates the rim on every profile with it.
 
     ``grid_px`` is the spacing of the rim-position grid of :func:`fit_blurred_steps`.
+
+    The circle fit's prior weight is the step's signal-to-residual ratio over its median,
+    capped at 2; equal weights gave HDR centre 0.161 / 1.006 → 0.198 / 0.948 px (median / p95)
+    but radius p95 0.96 → 1.25 %, the ratio squared (capped at 4) 0.190 / 1.128 px
+    (benchmark, 2026-12).
 
     Returns (circle, edge points N×2, inlier mask N, facts: sigma, profiles used, rms, reach and
     the rim line (α, g₀) of the last pass, None without one).
