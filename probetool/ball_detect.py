@@ -84,11 +84,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from probetool.circle_fit import Circle, fit_circle_algebraic, fit_circle_geometric
+from probetool.circle_fit import Circle, fit_circle_algebraic, fit_circle_geometric, sector_jackknife
 from probetool.errors import InputError, ProcessingError
 from probetool.log import info, warn
 from probetool.radial_profiles import as_float_pixels, luminance, profile_samples
-from probetool.rim_step import apply_rim_step
+from probetool.rim_step import apply_rim_step, step_fit_scale
 
 
 WORK_SIZE = 768
@@ -175,7 +175,11 @@ class Detection:
     mask; ``residual_rms`` the RMS geometric residual of the inliers (pixels); ``polarity``
     the mean sign of the rim step (+1: darker inside everywhere, −1: brighter inside);
     ``frame_fraction`` the fraction of the circumference inside the frame (< 1: the ball is
-    cut by the frame edge); ``candidates`` the other scored circles, best first.
+    cut by the frame edge); ``candidates`` the other scored circles, best first;
+    ``center_uncertainty_px`` the centre's standard error (pixels) from the inlier edge points
+    by :func:`~probetool.circle_fit.sector_jackknife` (:func:`set_center_uncertainty`, which
+    :func:`detect_ball` calls). No radius uncertainty is reported: the largest radius errors
+    (a wrong blur width moves the whole rim) are invisible to it.
     """
 
     circle: Circle
@@ -191,7 +195,12 @@ class Detection:
     method: str = "hough+radial-fit"
     seconds: float = 0.0
     rim_sigma_px: float | None = None
+    center_uncertainty_px: float | None = None
     candidates: list["Detection"] = field(default_factory=list, repr=False)
+
+    def uncertainty_text(self) -> str:
+        """" ± u" (the centre's uncertainty, pixels) for messages, or "" when there is none."""
+        return "" if self.center_uncertainty_px is None else f" ± {self.center_uncertainty_px:.2f}"
 
     def summary(self) -> dict:
         """JSON-ready facts (no arrays)."""
@@ -936,6 +945,7 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
         x0, y0 = region[1], region[2]
         best = _shifted(_rim_step_or_bright_side(region[0], _shifted(best, -x0, -y0), floor=floor, log_small=log_small,
                                                  scale=scale, encoding=encoding, origin=(x0, y0)), x0, y0)
+    set_center_uncertainty(best)
     elapsed = time.perf_counter() - start_time
     best.candidates = distinct[1:]
     best.seconds = elapsed
@@ -947,9 +957,23 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
     if best.frame_fraction < 0.999:
         warn("the ball is cut by the frame edge (%.0f%% of its rim is visible); the missing part is masked",
              100.0 * best.frame_fraction)
-    info("ball at %.2f,%.2f r %.2f px (confidence %.2f, rms %.3f px, %.3f s)", best.circle.cx, best.circle.cy,
-         best.circle.r, best.confidence, best.residual_rms, elapsed)
+    info("ball at %.2f,%.2f%s r %.2f px (confidence %.2f, rms %.3f px, %.3f s)", best.circle.cx, best.circle.cy,
+         best.uncertainty_text(), best.circle.r, best.confidence, best.residual_rms, elapsed)
     return best
+
+
+def set_center_uncertainty(detection: Detection) -> Detection:
+    """``detection`` with ``center_uncertainty_px`` set from its inlier edge points by
+    :func:`~probetool.circle_fit.sector_jackknife`, refitted as the detector fitted them (the
+    rim-step model's residual scale when it was used); None with fewer than 24 points."""
+    points = detection.edge_points[detection.inliers] if len(detection.edge_points) else np.zeros((0, 2))
+    detection.center_uncertainty_px = None
+    if len(points) >= 24:
+        sigma = detection.rim_sigma_px
+        spread = sector_jackknife(points, detection.circle,
+                                  max_scale=MAX_RESIDUAL_SCALE_PX if sigma is None else step_fit_scale(sigma))[0]
+        detection.center_uncertainty_px = spread if np.isfinite(spread) else None
+    return detection
 
 
 def check_circle(circle: Circle, width: int, height: int) -> None:
@@ -1006,8 +1030,9 @@ def debug_overlay(pixels: np.ndarray, detection: Detection, max_size: int = 1600
     cv2.circle(canvas, pt(c.cx, c.cy), int(round(c.r * s * f)), (0, 255, 0), thick, cv2.LINE_AA, shift)
     cv2.drawMarker(canvas, (int(round(c.cx * s - 0.5)), int(round(c.cy * s - 0.5))), (0, 255, 0),
                    cv2.MARKER_CROSS, max(8, int(12 * thick)), thick)
-    caption = (f"centre {c.cx:.2f},{c.cy:.2f}  r {c.r:.2f} px  confidence {detection.confidence:.2f}  "
-               f"rms {detection.residual_rms:.3f} px  inliers {100 * detection.inlier_fraction:.0f}%")
+    caption = (f"centre {c.cx:.2f},{c.cy:.2f}{detection.uncertainty_text()}  r {c.r:.2f} px  "
+               f"confidence {detection.confidence:.2f}  rms {detection.residual_rms:.3f} px  "
+               f"inliers {100 * detection.inlier_fraction:.0f}%")
     font_scale = max(0.45, canvas.shape[1] / 1800)
     (tw, th), base = cv2.getTextSize(caption, cv2.FONT_HERSHEY_SIMPLEX, font_scale, thick)
     cv2.rectangle(canvas, (0, 0), (min(canvas.shape[1] - 1, tw + 16), th + base + 12), (0, 0, 0), -1)

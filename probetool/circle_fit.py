@@ -4,6 +4,8 @@
   Closed-form and fast, but biased toward smaller circles on short or noisy arcs: a start.
 * :func:`fit_circle_geometric` — min Σ wᵢ ρ(‖pᵢ − c‖ − r) by Gauss–Newton with Tukey-biweight
   IRLS weights (scale 1.4826·MAD; Chernov, *Circular and Linear Regression*, 2010, ch. 4).
+* :func:`sector_jackknife` — the spread of a fit from leaving out one sector of the rim at a
+  time: an error estimate that sees errors shared by neighbouring points.
 
 Coordinates are continuous image coordinates, pixel (row i, column j) centred at (j + ½, i + ½)
 (``docs/conventions.md``).
@@ -107,3 +109,45 @@ def fit_circle_geometric(points: np.ndarray, start: Circle, weights: np.ndarray 
     if not (np.isfinite([cx, cy, r]).all() and r > 0):
         raise ProcessingError("circle fit diverged")
     return Circle(float(cx), float(cy), float(abs(r))), robust_w
+
+
+JACKKNIFE_SECTORS = 8
+"""Sectors of the rim left out in turn by :func:`sector_jackknife`. 4 and 16 ranked the 98 HDR
+benchmark captures' centre errors as well (rank correlation 0.52 and 0.51, against 0.51), but
+with 16 fewer errors lay within twice the estimate (73 % against 85 %; benchmark, 2026-12)."""
+
+
+def sector_jackknife(points: np.ndarray, circle: Circle, sectors: int = JACKKNIFE_SECTORS,
+                     max_scale: float | None = None) -> tuple[float, float]:
+    """Jackknife standard errors (centre, radius; pixels) of the robust geometric fit of ``points``
+    about ``circle``, leaving out one of ``sectors`` equal angular sectors at a time:
+    var = (n − 1)/n · Σₛ (θ₋ₛ − θ̄)² over the n sectors that hold points (Quenouille–Tukey
+    delete-a-group jackknife; Efron & Tibshirani, *An Introduction to the Bootstrap*, 1993,
+    ch. 11). The centre's error is √(var cx + var cy), the RMS distance to the truth of an
+    unbiased fit.
+
+    Leaving out whole sectors, not single points, keeps the errors that neighbouring points
+    share — reflected detail biasing a stretch of the rim one way — which a residual-based
+    rms/√N does not see. It cannot see an error the whole rim shares: a radius biased by a
+    wrong blur width moves every point alike, so the radius error is understated. NaN when
+    fewer than three sectors can be left out with at least 12 points remaining.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    angle = np.arctan2(pts[:, 1] - circle.cy, pts[:, 0] - circle.cx)
+    sector = np.minimum((((angle + np.pi) / (2.0 * np.pi)) * sectors).astype(int), sectors - 1)
+    fits = []
+    for k in np.unique(sector):
+        keep = sector != k
+        if np.count_nonzero(keep) < 12:
+            continue
+        try:
+            fit, _ = fit_circle_geometric(pts[keep], circle, max_scale=max_scale)
+        except ProcessingError:
+            continue
+        fits.append((fit.cx, fit.cy, fit.r))
+    if len(fits) < 3:
+        return float("nan"), float("nan")
+    fits = np.asarray(fits)
+    n = len(fits)
+    var = (n - 1) / n * np.sum((fits - fits.mean(axis=0)) ** 2, axis=0)
+    return float(np.sqrt(var[0] + var[1])), float(np.sqrt(var[2]))

@@ -155,6 +155,11 @@ DISPLAY_CLIP = 1.0 - 0.5 / 255.0
 """Display-encoded values at or above this are clipped highlights: excluded from the fit."""
 
 
+def step_fit_scale(sigma: float) -> float:
+    """The robust circle fit's residual-scale cap (pixels) for rim-step points of a rim of blur σ."""
+    return max(STEP_FIT_SCALE, 0.3 * sigma)
+
+
 def _norm_cdf(x: np.ndarray) -> np.ndarray:
     """Standard normal CDF Φ(x) = ½(1 + erf(x/√2)); erf by Abramowitz & Stegun 7.1.26 (|ε| < 1.5e-7)."""
     z = np.abs(x) / np.sqrt(2.0)
@@ -503,7 +508,7 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
         a = angles[ok]
         pts = np.stack([circle.cx + radius * np.cos(a), circle.cy + radius * np.sin(a)], axis=1)
         prior = np.minimum(snr[ok] / np.median(snr[ok]), 2.0)
-        new, robust_w = fit_circle_geometric(pts, circle, prior, max_scale=max(STEP_FIT_SCALE, 0.3 * sigma))
+        new, robust_w = fit_circle_geometric(pts, circle, prior, max_scale=step_fit_scale(sigma))
         if np.hypot(new.cx - circle.cx, new.cy - circle.cy) > 2.0 * reach or abs(new.r - circle.r) > 2.0 * reach:
             break  # the step model disagrees wildly: keep the previous circle
         circle = new

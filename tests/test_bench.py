@@ -92,3 +92,29 @@ def test_bootstrap_intervals_cover_the_true_statistics():
     assert bootstrap_intervals(np.full(50, 0.3)) == ((0.3, 0.3), (0.3, 0.3))
     with_misses = np.concatenate([np.full(90, 0.2), np.full(10, np.inf)])
     assert bootstrap_intervals(with_misses)[1][1] == np.inf and bootstrap_intervals(with_misses)[0][1] == 0.2
+
+
+def test_crop_uncertainty_calibration_counts_errors_within_multiples_of_the_reported_uncertainty():
+    """Errors 0.05, 0.15, 0.25, 0.35 px against an uncertainty of 0.1 px: 25 % within 1×, 50 % within
+    2×, 75 % within 3×; a miss (inf) and a detection without an uncertainty are left out.
+    Spearman's ρ of monotone data is ±1, ties share their mean rank, and a constant has none."""
+    import numpy as np
+
+    from probetool.bench.crop import _uncertainty_calibration, rank_correlation
+
+    assert rank_correlation(np.arange(9.0), np.arange(9.0) ** 3) == 1.0
+    assert rank_correlation(np.arange(9.0), -np.exp(np.arange(9.0))) == -1.0
+    assert rank_correlation([1.0, 2.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0]) == pytest.approx(np.sqrt(0.9))
+    assert np.isnan(rank_correlation(np.arange(4.0), np.full(4, 0.1)))
+    names = ("probetool, 8-bit frame", "probetool, HDR (as after merge)")
+    spreads = [0.1, 0.1, 0.1, 0.1, 0.1, None]
+    cases = [{"uncertainty": {("display", True): s, ("linear", True): s}} for s in spreads]
+    rows = [(e, 0.0, 0.0) for e in (0.05, 0.15, 0.25, 0.35, np.inf, 0.5)]
+    spreads_varying = [0.1, 0.2, 0.3, 0.4, 0.5, None]
+    cases_varying = [{"uncertainty": {("display", True): s, ("linear", True): s}} for s in spreads_varying]
+    text = _uncertainty_calibration([(cases, {n: rows for n in names})], names)
+    assert text.count("(4 detections)") == 2
+    assert "25 % within 1×, 50 % within 2×, 75 % within 3×" in text
+    assert "error / uncertainty median 2.00" in text
+    varying = _uncertainty_calibration([(cases_varying, {n: rows for n in names})], names)
+    assert "rank correlation with the error 1.00" in varying

@@ -88,6 +88,59 @@ def test_degenerate_points_raise():
         circle_fit.fit_circle_algebraic(pts)
 
 
+def _radially_noisy_circle(truth, n, rng, noise, offset=None):
+    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False) + rng.uniform(0.0, 2.0 * np.pi / n)
+    radius = truth.r + noise * rng.standard_normal(n) + (0.0 if offset is None else offset(a))
+    return np.stack([truth.cx + radius * np.cos(a), truth.cy + radius * np.sin(a)], axis=1)
+
+
+def test_sector_jackknife_matches_the_analytic_error_of_the_fit():
+    """360 points evenly round a circle with i.i.d. radial noise s = 0.3 px: the least-squares
+    centre has var cx = var cy = 2s²/N, so an RMS centre error of 2s/√N = 0.032 px, and the
+    radius s/√N = 0.016 px. Over 60 draws the fit's RMS errors match those within 15 %
+    (measured 0.034, 0.016) and the jackknife's RMS estimates lie within 0.9–1.4× the fit's
+    (measured 1.15× for the centre and 1.23× for the radius: the delete-a-group jackknife is
+    conservative)."""
+    rng = np.random.default_rng(0)
+    truth, n, noise = Circle(200.3, 150.7, 80.0), 360, 0.3
+    errors, estimates = [], []
+    for _ in range(60):
+        pts = _radially_noisy_circle(truth, n, rng, noise)
+        fit, _ = circle_fit.fit_circle_geometric(pts, truth)
+        errors.append((np.hypot(fit.cx - truth.cx, fit.cy - truth.cy), fit.r - truth.r))
+        estimates.append(circle_fit.sector_jackknife(pts, fit))
+    rms_error, rms_estimate = np.sqrt(np.mean(np.square(errors), axis=0)), np.sqrt(np.mean(np.square(estimates), axis=0))
+    assert rms_error == pytest.approx([2 * noise / np.sqrt(n), noise / np.sqrt(n)], rel=0.15)
+    assert np.all((rms_estimate >= 0.9 * rms_error) & (rms_estimate <= 1.4 * rms_error)), (rms_estimate, rms_error)
+
+
+def test_sector_jackknife_sees_a_stretch_of_the_rim_biased_one_way():
+    """A 46° stretch of the rim 0.6 px inside (reflected detail on one side): the mode-seeking fit
+    moves 0.14 px, which the residual-based formal error 2·rms/√N (0.038 px) misses; the
+    jackknife reports 0.10 px, five times its value without the stretch (0.019 px). Stated: at
+    least twice, and the error within 2×."""
+    rng = np.random.default_rng(1)
+    truth = Circle(200.3, 150.7, 80.0)
+    stretch = lambda a: np.where((a > 0.3) & (a < 1.1), -0.6, 0.0)  # noqa: E731
+    plain, biased = (_radially_noisy_circle(truth, 360, rng, 0.3, offset) for offset in (None, stretch))
+    fit_plain, _ = circle_fit.fit_circle_geometric(plain, truth, max_scale=0.35)
+    fit, _ = circle_fit.fit_circle_geometric(biased, truth, max_scale=0.35)
+    spread_plain = circle_fit.sector_jackknife(plain, fit_plain, max_scale=0.35)[0]
+    spread = circle_fit.sector_jackknife(biased, fit, max_scale=0.35)[0]
+    error = np.hypot(fit.cx - truth.cx, fit.cy - truth.cy)
+    assert spread >= 2.0 * spread_plain and error <= 2.0 * spread, (spread, spread_plain, error)
+
+
+def test_sector_jackknife_needs_three_sectors_and_ignores_translation():
+    rng = np.random.default_rng(2)
+    arc = _circle_points(0.0, 0.0, 50.0, 40, rng, arc=1.2)  # two of the eight sectors
+    assert np.isnan(circle_fit.sector_jackknife(arc, Circle(0.0, 0.0, 50.0))).all()
+    pts = _radially_noisy_circle(Circle(0.0, 0.0, 50.0), 200, rng, 0.2)
+    base = circle_fit.sector_jackknife(pts, Circle(0.0, 0.0, 50.0))
+    moved = circle_fit.sector_jackknife(pts + [1234.5, -987.25], Circle(1234.5, -987.25, 50.0))
+    assert np.allclose(base, moved, rtol=1e-6) and np.all(np.array(base) > 0)
+
+
 # ----------------------------------------------------------------------------- detection
 
 
@@ -312,6 +365,24 @@ def test_rim_step_model_on_synth_captures():
     assert np.median(centre) <= 0.25, centre
     assert np.median(centre) <= np.median(centre_edges), (centre, centre_edges)
     assert np.median(radius) <= 0.45, radius
+
+
+def test_detections_report_a_centre_uncertainty_that_covers_their_error():
+    """The nine ``synth`` captures above (HDR): every detection reports a finite, positive
+    ``center_uncertainty_px`` that survives strict JSON, and its centre error lies within twice
+    it on at least eight of them, the median error / uncertainty at most 1 (measured: all nine,
+    median 0.60)."""
+    import json
+
+    ratios = []
+    for cap in _synth_captures(9):
+        cx, cy, _ = cap["truth"]
+        d = bd.detect_ball(cap["hdr"])
+        assert d.center_uncertainty_px is not None and 0 < d.center_uncertainty_px < 5
+        assert json.loads(json.dumps(d.summary(), allow_nan=False))["center_uncertainty_px"] > 0
+        assert f"± {d.center_uncertainty_px:.2f}" in d.uncertainty_text()
+        ratios.append(np.hypot(d.circle.cx - cx, d.circle.cy - cy) / d.center_uncertainty_px)
+    assert np.count_nonzero(np.array(ratios) <= 2.0) >= 8 and np.median(ratios) <= 1.0, ratios
 
 
 def test_a_sharp_rim_takes_its_radius_from_the_lower_blur_quantile(monkeypatch):

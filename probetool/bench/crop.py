@@ -142,7 +142,7 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
     """Errors per method: ``names`` = (8-bit, HDR[, peer]); ``ablation`` the same detector
     without the final blurred-step rim model (the previous method), side by side. Each
     detection is also kept in ``case["found"][encoding, step_model]`` (the sensitivity row
-    reuses the unperturbed HDR ones)."""
+    reuses the unperturbed HDR ones), its centre uncertainty in ``case["uncertainty"]``."""
     from probetool import ball_detect
 
     rows = {n: [] for n in (*names[:2], *ablation, *names[2:])}
@@ -155,11 +155,12 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
             t0 = time.perf_counter()
             try:
                 det = ball_detect.detect_ball(image, encoding=encoding, step_model=step_model)
-                found = (det.circle.cx, det.circle.cy, det.circle.r)
+                found, spread = (det.circle.cx, det.circle.cy, det.circle.r), det.center_uncertainty_px
             except ProbeError:  # a miss counts as a miss, not a crash of the benchmark
-                found = None
+                found = spread = None
             rows[name].append(_errors(found, cx, cy, r, time.perf_counter() - t0))
             case.setdefault("found", {})[encoding, step_model] = found
+            case.setdefault("uncertainty", {})[encoding, step_model] = spread
         if len(names) > 2:
             t1 = time.perf_counter()
             frame = cap["frame"]
@@ -404,6 +405,45 @@ def _pooled_uncertainty(groups: list[tuple[list[dict], dict]], names: tuple[str,
             "lies wholly on one side of it.")
 
 
+def _average_ranks(values: np.ndarray) -> np.ndarray:
+    """Ranks 0…n−1 of ``values``, tied values sharing the mean of their ranks."""
+    _, tie_group, counts = np.unique(np.asarray(values, float), return_inverse=True, return_counts=True)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return (first + 0.5 * (counts - 1))[tie_group]
+
+
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's ρ: the correlation of the ranks of ``a`` and ``b`` (ties share their mean rank;
+    NaN when either is constant)."""
+    ra, rb = _average_ranks(a), _average_ranks(b)
+    if np.ptp(ra) == 0 or np.ptp(rb) == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _uncertainty_calibration(groups: list[tuple[list[dict], dict]], names: tuple[str, str]) -> str:
+    """How well the detections' reported centre uncertainty (``center_uncertainty_px``) predicts
+    their centre error over every capture of ``groups``, as a sentence."""
+    parts = []
+    for n, encoding in zip(names, ("display", "linear")):
+        errors, spreads = [], []
+        for cases, rows in groups:
+            for case, row in zip(cases, rows[n]):
+                spread = case["uncertainty"][encoding, True]
+                if np.isfinite(row[0]) and spread is not None:
+                    errors.append(row[0])
+                    spreads.append(spread)
+        errors, spreads = np.asarray(errors), np.asarray(spreads)
+        within = ", ".join(f"{100 * np.mean(errors <= k * spreads):.0f} % within {k}×" for k in (1, 2, 3))
+        parts.append(f"{n.removeprefix('probetool, ')} ({errors.size} detections): rank correlation with the "
+                     f"error {rank_correlation(errors, spreads):.2f}, error / uncertainty median "
+                     f"{np.median(errors / spreads):.2f}, {within}")
+    return ("Reported centre uncertainty (`center_uncertainty_px`, the sector jackknife of the final edge "
+            "points) against the true centre error, over the same captures: " + "; ".join(parts) + ". Were the "
+            "errors isotropic Gaussian and the uncertainty their RMS, 63 %, 98 % and 99.99 % would lie within 1×, "
+            "2× and 3× (Rayleigh: 1 − exp(−k²)).")
+
+
 def _errors(found, cx: float, cy: float, r: float, seconds: float) -> tuple[float, float, float]:
     if found is None:
         return np.inf, np.inf, seconds
@@ -465,6 +505,7 @@ def run(quick: bool, out_dir: Path) -> str:
     pooled = [(cases, rows), (size_cases, size_rows), (persp_cases, persp_rows)]
     lines += _conditions_table(pooled, names[:2])
     lines += ["", _pooled_uncertainty(pooled, names[:2])]
+    lines += ["", _uncertainty_calibration(pooled, names[:2])]
     ratio = summary[names[0]][2] / max(summary[names[2]][2], 1e-9)
     lines += ["", f"Speed ratio probetool / OpenCV Hough (median time, same run): {ratio:.2f}×. "
               f"Targets: centre ≤ {TARGETS[0]:g} px and radius ≤ {TARGETS[2]:g} % at the median, "

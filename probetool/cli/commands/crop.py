@@ -173,7 +173,8 @@ def command(inputs, output, circle_text, no_refine, size, margin, debug_png, cam
         if brackets:
             summary["brackets_cropped"] = len(crops)
         c = detection.circle
-        summary["message"] = (f"ball at {c.cx:.2f},{c.cy:.2f} r {c.r:.2f} px (confidence {detection.confidence:.2f})"
+        summary["message"] = (f"ball at {c.cx:.2f},{c.cy:.2f}{detection.uncertainty_text()} r {c.r:.2f} px"
+                              f" (confidence {detection.confidence:.2f})"
                               + "".join(f", wrote {o}" for o in summary.get("outputs", [])))
         return summary
 
@@ -195,7 +196,7 @@ def _detect(image, circle_values, no_refine):
         return ball_detect.Detection(circle=circle, confidence=1.0, residual_rms=0.0, inlier_fraction=1.0, contrast=0.0,
                                      structure=0.0, frame_fraction=1.0, polarity=0.0,
                                      edge_points=np.zeros((0, 2)), inliers=np.zeros(0, bool), method="given")
-    detection = ball_detect.refine_circle(image.rgb(), circle, encoding=encoding)
+    detection = ball_detect.set_center_uncertainty(ball_detect.refine_circle(image.rgb(), circle, encoding=encoding))
     detection.method = "given+radial-fit"
     return detection
 
