@@ -121,7 +121,9 @@ def test_sector_jackknife_sees_a_stretch_of_the_rim_biased_one_way():
     least twice, and the error within 2×."""
     rng = np.random.default_rng(1)
     truth = Circle(200.3, 150.7, 80.0)
-    stretch = lambda a: np.where((a > 0.3) & (a < 1.1), -0.6, 0.0)  # noqa: E731
+    def stretch(angle):
+        return np.where((angle > 0.3) & (angle < 1.1), -0.6, 0.0)
+
     plain, biased = (_radially_noisy_circle(truth, 360, rng, 0.3, offset) for offset in (None, stretch))
     fit_plain, _ = circle_fit.fit_circle_geometric(plain, truth, max_scale=0.35)
     fit, _ = circle_fit.fit_circle_geometric(biased, truth, max_scale=0.35)
