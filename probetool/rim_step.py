@@ -229,11 +229,12 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     unlike the residual alone, does not prefer windows lying wholly on the smooth
     background — refined by a parabola through the three best grid values. ``window``
     overrides the window; ``grid_px`` is the spacing of the t₀ grid. ``weights`` (K×S) are 0 for clipped or out-of-frame samples, so
-    clipped highlights are censored, not fitted. Two alternatives were measured worse over the
-    98 benchmark captures (centre error median / p95, px; 2026-12): requiring four unclipped
-    samples beyond t₀ + σ (8-bit 0.225 / 1.558 → 0.243 / 1.635), and taking the outermost
-    local optimum within 0.5 of the best log score instead of the best (HDR 0.161 / 1.006 →
-    0.242 / 1.151, 8-bit → 0.258 / 2.033).
+    clipped highlights are censored, not fitted. Three alternatives were measured worse over
+    the 98 benchmark captures (centre error median / p95, px; 2026-12): requiring four unclipped
+    samples beyond t₀ + σ (8-bit 0.225 / 1.558 → 0.243 / 1.635); taking the outermost local
+    optimum within 0.5 of the best log score instead of the best (HDR 0.161 / 1.006 → 0.242 /
+    1.151, 8-bit → 0.258 / 2.033); and ending the window at 3σ + 1.5 or 5σ + 3 instead of
+    4σ + 2 (HDR 0.194 / 1.402 and 0.188 / 1.175).
 
     ``rim_line`` = (α, g₀) replaces the free step by the ball's rim value α·aₖ + g₀
     (:func:`fit_rim_line`): Δₖ = (α − 1)·aₖ + g₀, one fewer unknown per profile, so that
