@@ -966,7 +966,7 @@ def set_center_uncertainty(detection: Detection) -> Detection:
     """``detection`` with ``center_uncertainty_px`` set from its inlier edge points by
     :func:`~probetool.circle_fit.sector_jackknife`, refitted as the detector fitted them (the
     rim-step model's residual scale when it was used); None with fewer than 24 points."""
-    points = detection.edge_points[detection.inliers] if len(detection.edge_points) else np.zeros((0, 2))
+    points = detection.edge_points[detection.inliers]
     detection.center_uncertainty_px = None
     if len(points) >= 24:
         sigma = detection.rim_sigma_px

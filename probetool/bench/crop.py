@@ -343,17 +343,17 @@ TARGETS = (0.25, 1.0, 0.2, 0.5)
 """The issue's targets: centre error (px) at the median and p95, radius error (%) at the median and p95."""
 
 
+def _pooled(groups: list[tuple[list[dict], dict]], name: str) -> tuple[list[dict], list[tuple]]:
+    """Every case of ``groups`` (sets of (cases, rows per method)) and its row of method ``name``."""
+    return [c for cases, _ in groups for c in cases], [row for _, rows in groups for row in rows[name]]
+
+
 def _conditions_table(groups: list[tuple[list[dict], dict]], names: tuple[str, str]) -> list[str]:
     """The probetool rows of every detection set pooled, then split by defocus blur and, at the largest
     blur, by ball radius: where the targets are met and where not."""
-    pooled = {n: [] for n in names}
-    blur, radius = [], []
-    for cases, rows in groups:
-        for n in names:
-            pooled[n] += rows[n]
-        blur += [c["blur"] for c in cases]
-        radius += [c["capture"]["truth"][2] for c in cases]
-    blur, radius = np.asarray(blur), np.asarray(radius)
+    pooled = {n: _pooled(groups, n)[1] for n in names}
+    cases = _pooled(groups, names[0])[0]
+    blur, radius = np.asarray([c["blur"] for c in cases]), np.asarray([c["capture"]["truth"][2] for c in cases])
     top = blur.max()
     splits = [(f"blur {b:g} px", blur == b) for b in np.unique(blur)]
     splits += [(f"blur {top:g} px, r < 150 px", (blur == top) & (radius < 150)),
@@ -392,7 +392,7 @@ def _pooled_uncertainty(groups: list[tuple[list[dict], dict]], names: tuple[str,
     """The sampling uncertainty of the "all" rows of :func:`_conditions_table`, as a sentence."""
     parts = []
     for n in names:
-        arr = np.asarray([row for _, rows in groups for row in rows[n]])
+        arr = np.asarray(_pooled(groups, n)[1])
         items = []
         for column, unit, what in ((0, "px", "centre"), (1, "%", "radius")):
             (m_lo, m_hi), (p_lo, p_hi) = bootstrap_intervals(arr[:, column])
@@ -426,14 +426,8 @@ def _uncertainty_calibration(groups: list[tuple[list[dict], dict]], names: tuple
     their centre error over every capture of ``groups``, as a sentence."""
     parts = []
     for n, encoding in zip(names, ("display", "linear")):
-        errors, spreads = [], []
-        for cases, rows in groups:
-            for case, row in zip(cases, rows[n]):
-                spread = case["uncertainty"][encoding, True]
-                if np.isfinite(row[0]) and spread is not None:
-                    errors.append(row[0])
-                    spreads.append(spread)
-        errors, spreads = np.asarray(errors), np.asarray(spreads)
+        pairs = [(row[0], case["uncertainty"][encoding, True]) for case, row in zip(*_pooled(groups, n))]
+        errors, spreads = np.asarray([(e, u) for e, u in pairs if np.isfinite(e) and u is not None]).T
         within = ", ".join(f"{100 * np.mean(errors <= k * spreads):.0f} % within {k}×" for k in (1, 2, 3))
         parts.append(f"{n.removeprefix('probetool, ')} ({errors.size} detections): rank correlation with the "
                      f"error {rank_correlation(errors, spreads):.2f}, error / uncertainty median "
