@@ -88,7 +88,7 @@ from probetool.circle_fit import Circle, fit_circle_algebraic, fit_circle_geomet
 from probetool.errors import InputError, ProcessingError
 from probetool.log import info, warn
 from probetool.radial_profiles import as_float_pixels, luminance, profile_samples
-from probetool.rim_step import apply_rim_step, step_fit_scale
+from probetool.rim_step import apply_rim_step, blur_sensitivity, step_fit_scale
 
 
 WORK_SIZE = 768
@@ -176,10 +176,8 @@ class Detection:
     the mean sign of the rim step (+1: darker inside everywhere, −1: brighter inside);
     ``frame_fraction`` the fraction of the circumference inside the frame (< 1: the ball is
     cut by the frame edge); ``candidates`` the other scored circles, best first;
-    ``center_uncertainty_px`` the centre's standard error (pixels) from the inlier edge points
-    by :func:`~probetool.circle_fit.sector_jackknife` (:func:`set_center_uncertainty`, which
-    :func:`detect_ball` calls). No radius uncertainty is reported: the largest radius errors
-    (a wrong blur width moves the whole rim) are invisible to it.
+    ``center_uncertainty_px`` and ``radius_uncertainty_px`` the standard errors (pixels) of the
+    centre and the radius (:func:`set_uncertainty`, which :func:`detect_ball` calls).
     """
 
     circle: Circle
@@ -196,11 +194,14 @@ class Detection:
     seconds: float = 0.0
     rim_sigma_px: float | None = None
     center_uncertainty_px: float | None = None
+    radius_uncertainty_px: float | None = None
     candidates: list["Detection"] = field(default_factory=list, repr=False)
 
-    def uncertainty_text(self) -> str:
-        """" ± u" (the centre's uncertainty, pixels) for messages, or "" when there is none."""
-        return "" if self.center_uncertainty_px is None else f" ± {self.center_uncertainty_px:.2f}"
+    def uncertainty_text(self, of: str = "center") -> str:
+        """" ± u" (the uncertainty of the "center" or the "radius", pixels) for messages, or ""
+        when there is none."""
+        value = self.center_uncertainty_px if of == "center" else self.radius_uncertainty_px
+        return "" if value is None else f" ± {value:.2f}"
 
     def summary(self) -> dict:
         """JSON-ready facts (no arrays)."""
@@ -945,7 +946,7 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
         x0, y0 = region[1], region[2]
         best = _shifted(_rim_step_or_bright_side(region[0], _shifted(best, -x0, -y0), floor=floor, log_small=log_small,
                                                  scale=scale, encoding=encoding, origin=(x0, y0)), x0, y0)
-    set_center_uncertainty(best)
+    set_uncertainty(best, region[0], encoding, region[1:])
     elapsed = time.perf_counter() - start_time
     best.candidates = distinct[1:]
     best.seconds = elapsed
@@ -957,22 +958,46 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
     if best.frame_fraction < 0.999:
         warn("the ball is cut by the frame edge (%.0f%% of its rim is visible); the missing part is masked",
              100.0 * best.frame_fraction)
-    info("ball at %.2f,%.2f%s r %.2f px (confidence %.2f, rms %.3f px, %.3f s)", best.circle.cx, best.circle.cy,
-         best.uncertainty_text(), best.circle.r, best.confidence, best.residual_rms, elapsed)
+    info("ball at %.2f,%.2f%s r %.2f%s px (confidence %.2f, rms %.3f px, %.3f s)", best.circle.cx, best.circle.cy,
+         best.uncertainty_text(), best.circle.r, best.uncertainty_text("radius"), best.confidence, best.residual_rms,
+         elapsed)
     return best
 
 
-def set_center_uncertainty(detection: Detection) -> Detection:
-    """``detection`` with ``center_uncertainty_px`` set from its inlier edge points by
-    :func:`~probetool.circle_fit.sector_jackknife`, refitted as the detector fitted them (the
-    rim-step model's residual scale when it was used); None with fewer than 24 points."""
+def set_uncertainty(detection: Detection, pixels: np.ndarray, encoding: str = "linear",
+                    origin: tuple[float, float] = (0.0, 0.0)) -> Detection:
+    """``detection`` with ``center_uncertainty_px`` and ``radius_uncertainty_px`` set; ``pixels``
+    the frame, or a region of it whose top-left corner lies at ``origin`` in the frame.
+
+    Two independent parts, added in quadrature. (1) The sector jackknife
+    (:func:`~probetool.circle_fit.sector_jackknife`) of the inlier edge points, refitted as the
+    detector fitted them (the rim-step model's residual scale when it was used): errors that
+    stretches of the rim share. (2) With the rim-step model, how far the circle moves for a
+    ``BLUR_SPREAD`` error of the rim's blur width (:func:`~probetool.rim_step.blur_sensitivity`):
+    an error the whole rim shares, which the edge points cannot show. Over the 98 benchmark
+    captures, part (2) raised the share of centre errors within twice the centre uncertainty
+    from 85 to 90 % (HDR) and from 80 to 84 % (8-bit), the rank correlations with the error
+    staying 0.51 and 0.64; for the radius, where the jackknife alone had 58 and 57 % within
+    twice (rank correlations 0.27 and 0.26), 94 and 86 % (0.42 and 0.48), for 9 ms more per
+    detection (median 0.132 → 0.141 s, HDR; benchmark, 2026-12). Without part (2) — no
+    rim-step model, or a refit that fails — the centre has part (1) alone and there is no
+    radius uncertainty; with fewer than 24 inlier edge points neither is reported.
+    """
     points = detection.edge_points[detection.inliers]
-    detection.center_uncertainty_px = None
-    if len(points) >= 24:
-        sigma = detection.rim_sigma_px
-        spread = sector_jackknife(points, detection.circle,
-                                  max_scale=MAX_RESIDUAL_SCALE_PX if sigma is None else step_fit_scale(sigma))[0]
-        detection.center_uncertainty_px = spread if np.isfinite(spread) else None
+    detection.center_uncertainty_px = detection.radius_uncertainty_px = None
+    if len(points) < 24:
+        return detection
+    sigma = detection.rim_sigma_px
+    centre, radius = sector_jackknife(points, detection.circle,
+                                      max_scale=MAX_RESIDUAL_SCALE_PX if sigma is None else step_fit_scale(sigma))
+    shift = (float("nan"),) * 2
+    if sigma is not None:
+        shift = blur_sensitivity(pixels, _shifted(detection.circle, -origin[0], -origin[1]), sigma, encoding)
+    if np.isfinite(shift[0]):
+        centre = np.hypot(centre, shift[0])
+    radius = np.hypot(radius, shift[1])  # NaN without the shift: the jackknife alone misses most of it
+    detection.center_uncertainty_px = float(centre) if np.isfinite(centre) else None
+    detection.radius_uncertainty_px = float(radius) if np.isfinite(radius) else None
     return detection
 
 
@@ -1030,7 +1055,8 @@ def debug_overlay(pixels: np.ndarray, detection: Detection, max_size: int = 1600
     cv2.circle(canvas, pt(c.cx, c.cy), int(round(c.r * s * f)), (0, 255, 0), thick, cv2.LINE_AA, shift)
     cv2.drawMarker(canvas, (int(round(c.cx * s - 0.5)), int(round(c.cy * s - 0.5))), (0, 255, 0),
                    cv2.MARKER_CROSS, max(8, int(12 * thick)), thick)
-    caption = (f"centre {c.cx:.2f},{c.cy:.2f}{detection.uncertainty_text()}  r {c.r:.2f} px  "
+    caption = (f"centre {c.cx:.2f},{c.cy:.2f}{detection.uncertainty_text()}  "
+               f"r {c.r:.2f}{detection.uncertainty_text('radius')} px  "
                f"confidence {detection.confidence:.2f}  rms {detection.residual_rms:.3f} px  "
                f"inliers {100 * detection.inlier_fraction:.0f}%")
     font_scale = max(0.45, canvas.shape[1] / 1800)

@@ -26,7 +26,10 @@ error of the edge points on a small blurred ball largely persists (a start 0.99 
 ends 1.09 px too large; the largest HDR radius errors). Searching ±3 px instead of ±1 px for
 each profile's rim in the blur estimate makes σ independent of the start but overstates it by
 the reflected rings (ortho radius p95 1.59 → 1.16 %, median centre error 0.16 → 0.21 px;
-benchmark, 2026-12).
+benchmark, 2026-12). Even from the detected circle, the σ that would put the radius on the truth
+differs from the estimate by 27 % (standard deviation, 1.5 px defocus; ``BLUR_SPREAD``), both
+ways, from capture to capture: that uncertainty is what :func:`blur_sensitivity` carries over to
+the circle, for the detector's reported uncertainties.
 
 At 1.5 px defocus the largest errors are the model's, not the search's: on the five worst HDR
 benchmark captures the detected circle explains the pixels better than the true one (the sum
@@ -150,6 +153,18 @@ STEP_INSIDE = (0.5, 0.5)
 benchmark captures (centre error median / p95, px) this gives 0.161 / 1.006; (0.5, 1.0) gave
 0.200 / 1.059, (1.0, 0.5) 0.242 / 1.106, (0.25, 0.5) 0.196 / 1.167 and (0.5, 0.25)
 0.183 / 1.074 (benchmark, 2026-12)."""
+
+BLUR_SPREAD = 0.2
+"""Relative uncertainty of the rim's blur width for :func:`blur_sensitivity`. On the HDR benchmark
+captures at 1.5 px defocus, the σ that put the radius refined from the detected circle on the
+truth was 0.61 to 1.65 times the estimate (median 1.00, standard deviation of the log ratio 0.27;
+30 of 33 captures, the other three had no such σ within 0.6–1.7 times; benchmark, 2026-12). The
+smaller 0.2 is used because the result is added in quadrature to the jackknife's part, and with
+it 94 % of the HDR radius errors already lie within twice the reported uncertainty."""
+
+SENSITIVITY_PASSES = 1
+"""Rim-step passes of each of the two refits of :func:`blur_sensitivity` (on the
+``RIM_SELECT_GRID_PX`` grid)."""
 
 DISPLAY_CLIP = 1.0 - 0.5 / 255.0
 """Display-encoded values at or above this are clipped highlights: excluded from the fit."""
@@ -321,7 +336,12 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
 
 def _step_profiles(pixels: np.ndarray, circle: Circle, n_angles: int, inner: float, outer: float,
                    encoding: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Linear-luminance radial profiles (K×S), their weights, offsets from the rim (S) and angles (K)."""
+    """Linear-luminance radial profiles (K×S), their weights, offsets from the rim (S) and angles (K).
+
+    Luminance, not colour: fitting R, G and B with one rim position per profile (the channels'
+    log likelihood ratios summed) was worse over the 98 HDR benchmark captures, centre error
+    0.161 / 1.006 → 0.191 / 0.976 px and radius error 0.085 / 0.960 → 0.094 / 1.103 % (median /
+    p95), for about twice the time (benchmark, 2026-12)."""
     h = STEP_SAMPLE_PX
     half = max(inner, outer)
     lum, radii, angles, inside = profile_samples(pixels, circle, half, n_angles, h)
@@ -382,7 +402,14 @@ def rim_blur(widths: np.ndarray, encoding: str = "linear", for_radius: bool = Fa
     σ (HDR benchmark captures at 0.7 px defocus: 0.94 against the 0.75 px that puts the rim
     on the truth, at the median), and lower quantiles are taken: ``BLUR_RADIUS_QUANTILE`` for
     the radius (``for_radius``), ``BLUR_SHARP_QUANTILE`` for the circle fit of a
-    display-encoded frame."""
+    display-encoded frame.
+
+    The ball's interior, which shares the rim's focus, did not give a better σ: the
+    gradient-magnitude ratio of its edges before and after a known re-blur (S. Zhuo and T.
+    Sim, "Defocus map estimation from a single image", Pattern Recognition 44(9), 2011) put
+    the HDR benchmark captures at 1.5 px defocus anywhere from 1.2 to 1.8 px (median over the
+    strongest edges, p10–p90), and at 0.8–1.2 px the small balls, whose compressed reflections
+    are fine texture (benchmark, 2026-12)."""
     quantile = BLUR_QUANTILE
     if float(np.median(widths)) < BLUR_SHARP_BELOW:
         quantile = BLUR_RADIUS_QUANTILE if for_radius else BLUR_SHARP_QUANTILE if encoding == "display" else quantile
@@ -405,7 +432,12 @@ def fit_rim_line(background: np.ndarray, rim: np.ndarray, iterations: int = 20) 
     One line for the ball, not a rim value per profile: letting each profile's rim value
     follow a running median (9 or 31 profiles) of the line's residuals was worse (HDR centre
     0.161 / 1.006 → 0.215 / 1.449 and 0.233 / 1.321 px, median / p95; benchmark, 2026-12):
-    the free steps' rim values are biased by the reflection just inside.
+    the free steps' rim values are biased by the reflection just inside. So was a rim value
+    varying round the ball by one or two harmonics, rim = α·background + g₀ + Σₕ (aₕ cos hφ +
+    bₕ sin hφ) (0.229 / 1.496 and 0.234 / 1.351 px; kept only where its edge points fit their
+    circle better, 0.180 / 1.104 and 0.189 / 1.095 px): a rim value that varies as cos φ moves
+    the rim as cos φ, which is a shift of the centre. It mended orthographic capture #19 (2.12 →
+    0.10 px), where a horizon passes behind the ball, and broke #30 (0.48 → 6.45 px).
 
     The repeated median resists up to half the points being outliers, as the least median of
     squares over 400 random point pairs that it replaced did, but it draws nothing at random
@@ -527,7 +559,10 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
 
     The step model converges only within about a pixel of the rim, and the edge-point circle
     tends to sit inside it (on the first bright reflected feature), so it is started from
-    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r), sigma estimated once.
+    that circle grown by each of ``RIM_STARTS`` × max(1 px, 0.4 % r), sigma estimated once
+    (estimating it again about each start, or about the chosen circle before the remaining
+    passes, was worse: HDR centre 0.161 / 1.006 → 0.186 / 1.484 and 0.202 / 1.381 px, median /
+    p95; benchmark, 2026-12).
     After ``RIM_SELECT_PASSES`` passes from each (on a ``RIM_SELECT_GRID_PX`` grid: choosing
     needs less than finishing), the fit whose edge points agree best with their circle
     (least residual RMS, among fits that keep at least ``RIM_MIN_SUPPORT`` of the
@@ -589,3 +624,28 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     detection.rim_sigma_px = facts["rim_sigma_px"]
     detection.method = detection.method + "+rim-step"
     return detection
+
+
+def blur_sensitivity(pixels: np.ndarray, circle: Circle, sigma: float, encoding: str = "linear",
+                     spread: float = BLUR_SPREAD) -> tuple[float, float]:
+    """How far the rim-step circle moves when the blur width is off by the fraction ``spread``:
+    half the distance between the centres, and half the difference of the radii, of the
+    circles refined from ``circle`` with σ·(1 − spread) and σ·(1 + spread)
+    (``SENSITIVITY_PASSES`` passes each). (NaN, NaN) when either refit fails.
+
+    The rim's position follows the σ it is fitted with, by as much as 2 px per pixel of σ on a
+    small blurred ball, and the σ that would put it on the truth differs from the estimate, one
+    way or the other, by about ``BLUR_SPREAD`` of it. An error of σ moves the whole rim, and
+    with uneven contrast round the rim also the centre, but the edge points stay on a circle,
+    so the sector jackknife of :mod:`probetool.circle_fit` cannot see it. This carries the
+    uncertainty of σ over to the circle, as a finite difference.
+    """
+    fits = []
+    for factor in (1.0 - spread, 1.0 + spread):
+        try:
+            fits.append(refine_rim_step(pixels, circle, encoding=encoding, sigma=sigma * factor,
+                                        passes=SENSITIVITY_PASSES, grid_px=RIM_SELECT_GRID_PX)[0])
+        except ProcessingError:
+            return float("nan"), float("nan")
+    low, high = fits
+    return 0.5 * float(np.hypot(high.cx - low.cx, high.cy - low.cy)), 0.5 * abs(high.r - low.r)

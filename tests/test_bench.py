@@ -95,8 +95,9 @@ def test_bootstrap_intervals_cover_the_true_statistics():
 
 
 def test_crop_uncertainty_calibration_counts_errors_within_multiples_of_the_reported_uncertainty():
-    """Errors 0.05, 0.15, 0.25, 0.35 px against an uncertainty of 0.1 px: 25 % within 1×, 50 % within
-    2×, 75 % within 3×; a miss (inf) and a detection without an uncertainty are left out.
+    """Centre errors 0.05, 0.15, 0.25, 0.35 px against an uncertainty of 0.1 px: 25 % within 1×, 50 %
+    within 2×, 75 % within 3×; radius errors 0.1 … 0.7 % of r = 50 px (0.05 … 0.35 px) against 0.05 px:
+    25 %, 25 % and 50 %. A miss (inf) and a detection without an uncertainty are left out.
     Spearman's ρ of monotone data is ±1, ties share their mean rank, and a constant has none."""
     import numpy as np
 
@@ -107,14 +108,17 @@ def test_crop_uncertainty_calibration_counts_errors_within_multiples_of_the_repo
     assert rank_correlation([1.0, 2.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0]) == pytest.approx(np.sqrt(0.9))
     assert np.isnan(rank_correlation(np.arange(4.0), np.full(4, 0.1)))
     names = ("probetool, 8-bit frame", "probetool, HDR (as after merge)")
-    spreads = [0.1, 0.1, 0.1, 0.1, 0.1, None]
-    cases = [{"uncertainty": {("display", True): s, ("linear", True): s}} for s in spreads]
-    rows = [(e, 0.0, 0.0) for e in (0.05, 0.15, 0.25, 0.35, np.inf, 0.5)]
-    spreads_varying = [0.1, 0.2, 0.3, 0.4, 0.5, None]
-    cases_varying = [{"uncertainty": {("display", True): s, ("linear", True): s}} for s in spreads_varying]
-    text = _uncertainty_calibration([(cases, {n: rows for n in names})], names)
-    assert text.count("(4 detections)") == 2
-    assert "25 % within 1×, 50 % within 2×, 75 % within 3×" in text
-    assert "error / uncertainty median 2.00" in text
-    varying = _uncertainty_calibration([(cases_varying, {n: rows for n in names})], names)
-    assert "rank correlation with the error 1.00" in varying
+
+    def cases(spreads):
+        return [{"uncertainty": {("display", True): s, ("linear", True): s}, "capture": {"truth": (0.0, 0.0, 50.0)}}
+                for s in spreads]
+
+    rows = [(e, 2.0 * e, 0.0) for e in (0.05, 0.15, 0.25, 0.35, np.inf, 0.5)]
+    text = _uncertainty_calibration([(cases([(0.1, 0.05)] * 5 + [(None, None)]), {n: rows for n in names})], names)
+    assert text.count("(4 detections)") == 4
+    assert text.count("25 % within 1×, 50 % within 2×, 75 % within 3×") == 2
+    assert text.count("25 % within 1×, 25 % within 2×, 50 % within 3×") == 2
+    assert "error / uncertainty median 2.00" in text and "error / uncertainty median 4.00" in text
+    varying = cases([(s, s) for s in (0.1, 0.2, 0.3, 0.4, 0.5)] + [(None, None)])
+    assert _uncertainty_calibration([(varying, {n: rows for n in names})], names).count(
+        "rank correlation with the error 1.00") == 4

@@ -37,7 +37,8 @@ def test_crop_writes_a_mirrorball_with_alpha_and_metadata(run_cli, ball_exr, tmp
     cx, cy = summary["ball"]["center"]
     assert np.hypot(cx - BALL[0], cy - BALL[1]) < 0.3 and abs(summary["ball"]["radius"] - BALL[2]) < 0.3
     assert summary["camera_reflection"]["image_px"] == pytest.approx([cx, cy])
-    assert 0 < summary["ball"]["center_uncertainty_px"] < 0.5 and " ± " in summary["message"]
+    assert 0 < summary["ball"]["center_uncertainty_px"] < 0.5 and 0 < summary["ball"]["radius_uncertainty_px"] < 0.5
+    assert summary["message"].count(" ± ") == 2
     image = read_image(out)
     assert (image.width, image.height, image.channels) == (128, 128, ("R", "G", "B", "A"))
     assert image.metadata["attributes"]["probetool:envmap"] == "mirrorball"  # what maps reads
@@ -56,9 +57,11 @@ def test_given_circle_and_its_errors(run_cli, ball_exr, tmp_path):
     assert code == 0, err
     assert json.loads(stdout)["ball"]["method"] == "given+radial-fit"
     assert json.loads(stdout)["ball"]["center_uncertainty_px"] > 0
+    assert json.loads(stdout)["ball"]["radius_uncertainty_px"] > 0
     code, stdout, err = run_cli("--json", "crop", ball_exr, "-o", out, "--circle", "201,150,92", "--no-refine")
     assert json.loads(stdout)["ball"]["center"] == [201.0, 150.0]
     assert json.loads(stdout)["ball"]["center_uncertainty_px"] is None
+    assert json.loads(stdout)["ball"]["radius_uncertainty_px"] is None
     code, _, err = run_cli("crop", ball_exr, "-o", out, "--circle", "900,150,50")
     assert code == 2 and "outside" in err and len(err.strip().splitlines()) == 1
     code, _, err = run_cli("crop", ball_exr, "-o", out, "--circle", "1,2")

@@ -369,22 +369,47 @@ def test_rim_step_model_on_synth_captures():
     assert np.median(radius) <= 0.45, radius
 
 
-def test_detections_report_a_centre_uncertainty_that_covers_their_error():
+def test_detections_report_uncertainties_that_cover_their_errors():
     """The nine ``synth`` captures above (HDR): every detection reports a finite, positive
-    ``center_uncertainty_px`` that survives strict JSON, and its centre error lies within twice
-    it on at least eight of them, the median error / uncertainty at most 1 (measured: all nine,
-    median 0.60)."""
+    ``center_uncertainty_px`` and ``radius_uncertainty_px`` that survive strict JSON, and each
+    error lies within twice its uncertainty on at least eight of them, the median error /
+    uncertainty at most 1 (measured: all nine for both; medians 0.56 and 0.41)."""
     import json
 
-    ratios = []
+    centre_ratios, radius_ratios = [], []
     for cap in _synth_captures(9):
-        cx, cy, _ = cap["truth"]
+        cx, cy, r = cap["truth"]
         d = bd.detect_ball(cap["hdr"])
-        assert d.center_uncertainty_px is not None and 0 < d.center_uncertainty_px < 5
-        assert json.loads(json.dumps(d.summary(), allow_nan=False))["center_uncertainty_px"] > 0
-        assert f"± {d.center_uncertainty_px:.2f}" in d.uncertainty_text()
-        ratios.append(np.hypot(d.circle.cx - cx, d.circle.cy - cy) / d.center_uncertainty_px)
-    assert np.count_nonzero(np.array(ratios) <= 2.0) >= 8 and np.median(ratios) <= 1.0, ratios
+        summary = json.loads(json.dumps(d.summary(), allow_nan=False))
+        for key, value, of in (("center_uncertainty_px", d.center_uncertainty_px, "center"),
+                               ("radius_uncertainty_px", d.radius_uncertainty_px, "radius")):
+            assert value is not None and 0 < value < 5 and summary[key] > 0
+            assert d.uncertainty_text(of) == f" ± {value:.2f}"
+        centre_ratios.append(np.hypot(d.circle.cx - cx, d.circle.cy - cy) / d.center_uncertainty_px)
+        radius_ratios.append(abs(d.circle.r - r) / d.radius_uncertainty_px)
+    for ratios in (centre_ratios, radius_ratios):
+        assert np.count_nonzero(np.array(ratios) <= 2.0) >= 8 and np.median(ratios) <= 1.0, ratios
+
+
+def test_a_wrong_blur_width_moves_a_uniform_rim_outward_or_inward_alike():
+    """A ball reflecting a uniform environment in front of a textured background: the rim is the
+    same all round, so refitting it with a blur width 20 % off moves the radius, more the more
+    blurred the rim, and not the centre. Stated tolerances (measured: radius 0.20, 0.34 and
+    0.74 px at defocus 0, 0.7 and 1.5 px; centre ≤ 0.01 px): radius shift 0.1 … 1.2 px and
+    increasing with the blur, centre shift below 0.05 px."""
+    import cv2
+
+    background = smooth_noise(200, 240, np.random.default_rng(3)) * 0.6
+    truth = Circle(117.3, 96.6, 60.0)
+    image = render_ortho_ball(240, 200, truth.cx, truth.cy, truth.r, env=lambda d: np.ones(d.shape[:-1] + (3,)),
+                              background=background).astype(np.float32)
+    radius_shifts = []
+    for blur in (0.0, 0.7, 1.5):
+        blurred = cv2.GaussianBlur(image, (0, 0), blur) if blur else image
+        centre, radius = rim_step.blur_sensitivity(blurred, truth, float(np.hypot(blur, 0.5)))
+        assert centre < 0.05 and 0.1 < radius < 1.2, (blur, centre, radius)
+        radius_shifts.append(radius)
+    assert np.all(np.diff(radius_shifts) > 0), radius_shifts
 
 
 def test_a_sharp_rim_takes_its_radius_from_the_lower_blur_quantile(monkeypatch):

@@ -142,7 +142,7 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
     """Errors per method: ``names`` = (8-bit, HDR[, peer]); ``ablation`` the same detector
     without the final blurred-step rim model (the previous method), side by side. Each
     detection is also kept in ``case["found"][encoding, step_model]`` (the sensitivity row
-    reuses the unperturbed HDR ones), its centre uncertainty in ``case["uncertainty"]``."""
+    reuses the unperturbed HDR ones), its (centre, radius) uncertainty in ``case["uncertainty"]``."""
     from probetool import ball_detect
 
     rows = {n: [] for n in (*names[:2], *ablation, *names[2:])}
@@ -155,9 +155,10 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
             t0 = time.perf_counter()
             try:
                 det = ball_detect.detect_ball(image, encoding=encoding, step_model=step_model)
-                found, spread = (det.circle.cx, det.circle.cy, det.circle.r), det.center_uncertainty_px
+                found = (det.circle.cx, det.circle.cy, det.circle.r)
+                spread = (det.center_uncertainty_px, det.radius_uncertainty_px)
             except ProbeError:  # a miss counts as a miss, not a crash of the benchmark
-                found = spread = None
+                found, spread = None, (None, None)
             rows[name].append(_errors(found, cx, cy, r, time.perf_counter() - t0))
             case.setdefault("found", {})[encoding, step_model] = found
             case.setdefault("uncertainty", {})[encoding, step_model] = spread
@@ -422,20 +423,31 @@ def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _uncertainty_calibration(groups: list[tuple[list[dict], dict]], names: tuple[str, str]) -> str:
-    """How well the detections' reported centre uncertainty (``center_uncertainty_px``) predicts
-    their centre error over every capture of ``groups``, as a sentence."""
+    """How well the detections' reported uncertainties (``center_uncertainty_px``,
+    ``radius_uncertainty_px``) predict their centre and radius errors over every capture of
+    ``groups``, as a sentence."""
     parts = []
-    for n, encoding in zip(names, ("display", "linear")):
-        pairs = [(row[0], case["uncertainty"][encoding, True]) for case, row in zip(*_pooled(groups, n))]
-        errors, spreads = np.asarray([(e, u) for e, u in pairs if np.isfinite(e) and u is not None]).T
-        within = ", ".join(f"{100 * np.mean(errors <= k * spreads):.0f} % within {k}×" for k in (1, 2, 3))
-        parts.append(f"{n.removeprefix('probetool, ')} ({errors.size} detections): rank correlation with the "
-                     f"error {rank_correlation(errors, spreads):.2f}, error / uncertainty median "
-                     f"{np.median(errors / spreads):.2f}, {within}")
-    return ("Reported centre uncertainty (`center_uncertainty_px`, the sector jackknife of the final edge "
-            "points) against the true centre error, over the same captures: " + "; ".join(parts) + ". Were the "
-            "errors isotropic Gaussian and the uncertainty their RMS, 63 %, 98 % and 99.99 % would lie within 1×, "
-            "2× and 3× (Rayleigh: 1 − exp(−k²)).")
+    for what, index in (("centre", 0), ("radius", 1)):
+        for n, encoding in zip(names, ("display", "linear")):
+            pairs = []
+            for case, row in zip(*_pooled(groups, n)):
+                error = row[0] if index == 0 else row[1] / 100.0 * case["capture"]["truth"][2]  # % → px
+                spread = case["uncertainty"][encoding, True][index]
+                if np.isfinite(error) and spread is not None:
+                    pairs.append((error, spread))
+            errors, spreads = np.asarray(pairs).T
+            within = ", ".join(f"{100 * np.mean(errors <= k * spreads):.0f} % within {k}×" for k in (1, 2, 3))
+            parts.append(f"{what}, {n.removeprefix('probetool, ')} ({errors.size} detections): rank correlation "
+                         f"with the error {rank_correlation(errors, spreads):.2f}, error / uncertainty median "
+                         f"{np.median(errors / spreads):.2f}, {within}")
+    from probetool.rim_step import BLUR_SPREAD
+
+    return ("Reported uncertainties (`center_uncertainty_px` and `radius_uncertainty_px`: the sector jackknife "
+            f"of the final edge points and the circle's shift for a {100 * BLUR_SPREAD:.0f} % error of the rim's "
+            "blur width, in quadrature) against the true errors, over the same captures: " + "; ".join(parts)
+            + ". Were the errors Gaussian and the uncertainty their RMS (the centre's: of an isotropic 2-D "
+            "error), 63 %, 98 % and 99.99 % of centre errors (Rayleigh: 1 − exp(−k²)) and 68 %, 95 % and 99.7 % "
+            "of radius errors would lie within 1×, 2× and 3×.")
 
 
 def _errors(found, cx: float, cy: float, r: float, seconds: float) -> tuple[float, float, float]:

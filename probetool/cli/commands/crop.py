@@ -70,6 +70,12 @@ def command(inputs, output, circle_text, no_refine, size, margin, debug_png, cam
     With --two-view the same camera model (--camera perspective, focal length, distance)
     is used for both views, so each view's blind cone and validity are exact.
 
+    The ball is reported as "ball at X,Y ± U r R ± V px": U and V are standard errors
+    of the centre and the radius (center_uncertainty_px, radius_uncertainty_px in
+    --json), from the scatter of the rim over its sectors and from how far the circle
+    moves when the rim's blur width is taken a little smaller or larger. A soft rim on
+    a small ball is the least certain: refocus on the ball or fill more of the frame.
+
     \b
     Examples:
       probetool crop hdr.exr -o ball.exr --debug overlay.png
@@ -173,7 +179,8 @@ def command(inputs, output, circle_text, no_refine, size, margin, debug_png, cam
         if brackets:
             summary["brackets_cropped"] = len(crops)
         c = detection.circle
-        summary["message"] = (f"ball at {c.cx:.2f},{c.cy:.2f}{detection.uncertainty_text()} r {c.r:.2f} px"
+        summary["message"] = (f"ball at {c.cx:.2f},{c.cy:.2f}{detection.uncertainty_text()}"
+                              f" r {c.r:.2f}{detection.uncertainty_text('radius')} px"
                               f" (confidence {detection.confidence:.2f})"
                               + "".join(f", wrote {o}" for o in summary.get("outputs", [])))
         return summary
@@ -196,7 +203,9 @@ def _detect(image, circle_values, no_refine):
         return ball_detect.Detection(circle=circle, confidence=1.0, residual_rms=0.0, inlier_fraction=1.0, contrast=0.0,
                                      structure=0.0, frame_fraction=1.0, polarity=0.0,
                                      edge_points=np.zeros((0, 2)), inliers=np.zeros(0, bool), method="given")
-    detection = ball_detect.set_center_uncertainty(ball_detect.refine_circle(image.rgb(), circle, encoding=encoding))
+    pixels = image.rgb()
+    detection = ball_detect.refine_circle(pixels, circle, encoding=encoding)
+    ball_detect.set_uncertainty(detection, pixels, encoding)
     detection.method = "given+radial-fit"
     return detection
 
