@@ -30,7 +30,7 @@ def profile_samples(pixels: np.ndarray, circle: Circle, half_width: float, n_ang
     """Luminance (linear in the pixels) sampled bilinearly along ``n_angles`` radial profiles
     crossing ``circle``, every ``step`` pixels within ±``half_width`` of its rim.
 
-    Returns (log-lum K×S, radii S, angles K, in-frame mask K×S).
+    Returns (luminance K×S, linear in the pixels; radii S, angles K, in-frame mask K×S).
     """
     import cv2
 
