@@ -48,6 +48,12 @@ the rim is placed on the ring 1–1.5 px inside (perspective capture #3, left si
 forced through the origin (rim = α·background, the perspective limit) fixes that capture
 (0.66 → 0.10 px) but not the set (perspective centre p95 HDR 1.05 → 1.10 px, 8-bit 1.10 →
 0.92 px; HDR #9 0.81 → 1.81 px; benchmark, 2026-12).
+
+On an 8-bit frame whose background is clipped all round the ball (3 of the 98 benchmark
+frames: small balls against a bright sky) no step can be fitted, even from the true circle.
+The background level is censored, and with it the step's height, which trades against the
+step's position. The edge-point circle is kept there (radius errors 0.6–2.4 %). A censored
+(Tobit) likelihood for the clipped samples might recover some of them; it was not tried.
 """
 
 from __future__ import annotations
@@ -250,6 +256,17 @@ def fit_blurred_steps(profiles: np.ndarray, weights: np.ndarray, offsets: np.nda
     optimum within 0.5 of the best log score instead of the best (HDR 0.161 / 1.006 → 0.242 /
     1.151, 8-bit → 0.258 / 2.033); and ending the window at 3σ + 1.5 or 5σ + 3 instead of
     4σ + 2 (HDR 0.194 / 1.402 and 0.188 / 1.175).
+
+    The window's ends are hard, so the score jumps whenever a sample (every
+    ``STEP_SAMPLE_PX``, at the same offsets on every profile) enters or leaves it: the optima
+    cluster at the samples' phase, and in :func:`rim_blur_widths` 44–81 % of the per-profile
+    widths land exactly on a ``STEP_SIGMAS`` value (perspective captures at 1.5 px defocus).
+    Ends ramped linearly over one sample spacing make the score continuous in t₀ but were worse
+    (median / p95): HDR centre 0.161 / 1.006 → 0.208 / 1.094 px, radius 0.085 / 0.960 → 0.111 /
+    0.990 %; ramped in the blur estimate only 0.182 / 0.963 px and 0.099 / 0.956 %, in the
+    circle passes only 0.171 / 1.019 px and 0.097 / 1.064 % (benchmark, 2026-12). The
+    blur-width quantiles were chosen with the hard window; with ramps the radius at 0.7 px
+    defocus moved inward (median signed error −0.09 → −0.18 %).
 
     ``rim_line`` = (α, g₀) replaces the free step by the ball's rim value α·aₖ + g₀
     (:func:`fit_rim_line`): Δₖ = (α − 1)·aₖ + g₀, one fewer unknown per profile, so that
@@ -553,9 +570,11 @@ def refine_rim_step(pixels: np.ndarray, start: Circle, *, encoding: str = "linea
                               "rim_reach_px": float(reach), "rim_line": line}
 
 
-def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "linear") -> Detection:
-    """``detection`` with its circle refined by :func:`refine_rim_step` (edge points, inliers and
-    residual replaced by the step model's).
+def rim_step_circle(pixels: np.ndarray, start: Circle, encoding: str = "linear"
+                    ) -> tuple[Circle, np.ndarray, np.ndarray, dict] | None:
+    """The detector's rim-step stage: the circle refined by :func:`refine_rim_step` from the
+    edge-point circle ``start``, as (circle, edge points, inlier mask, facts) like
+    :func:`refine_rim_step`.
 
     The step model converges only within about a pixel of the rim, and the edge-point circle
     tends to sit inside it (on the first bright reflected feature), so it is started from
@@ -571,20 +590,35 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     fit free steps and only the remaining passes the rim line (``RIM_LINE``): as good (98
     benchmark frames: centre p95 1.73 → 1.64 px, radius p95 1.23 → 1.11 %, medians 0.01 px
     and 0.01 % worse) for about 20 % less time in this stage; on linear (HDR) pixels choosing
-    that way was worse (orthographic set: centre 0.16 / 1.63 → 0.21 / 1.79 px). The edge-point
-    circle is kept when the step model cannot be fitted (too few unclipped, contrasted
-    profiles) or moves it by more than max(2 px, 1 % r) beyond the largest start. On a sharp
+    that way was worse (orthographic set: centre 0.16 / 1.63 → 0.21 / 1.79 px). It returns None
+    (and :func:`apply_rim_step` keeps the edge-point circle) when the step model cannot be
+    fitted (too few unclipped, contrasted profiles) or moves the circle by more than
+    max(2 px, 1 % r) beyond the largest start. On a sharp
     rim one more pass with the lower σ of ``BLUR_RADIUS_QUANTILE`` gives the radius (the
     centre, edge points and residual stay those of the fit).
+
+    The growths cannot mend an edge-point circle that is off to one side. On the 8-bit frame of
+    size-range capture #28 (r = 283 px, 1.5 px defocus) clipped sky leaves edge points on
+    one side only, 3–5 px inside the rim on the right and 4–6 px outside it on the left, and
+    the circle ends 5.5 px off (0.14 px on the HDR image, whose edge points go all round). On
+    that capture three other searches were tried, and none was accepted: a ±6 px search and
+    a search extended outward by the largest growth end 2.6–4.3 px off (one to three passes);
+    the circle that maximises the profiles' summed log likelihood ratio over ±8 px ends 2.9 px
+    off (HDR 3.7 px), because the reflected edges score higher than the rim.
+    From the true circle the edge points' RMS is larger (0.72 against 0.61 px), so the RMS
+    choice would not pick it either. Started on the true circle, this stage still misses the
+    p95 targets at 1.5 px defocus on balls under 150 px (``docs/benchmarks/crop.md``, the
+    rows "from the true circle"): that part of the error is the rim model's, not the
+    search's.
     """
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")
-    c = detection.circle
+    c = start
     unit = max(1.0, RIM_START_FRACTION * c.r)
     try:
         widths = rim_blur_widths(as_float_pixels(pixels), c, encoding)
     except ProcessingError:
-        return detection
+        return None
     sigma, radius_sigma = rim_blur(widths, encoding), rim_blur(widths, encoding, for_radius=True)
     fits = []
     select = RIM_SELECT_PASSES if len(RIM_STARTS) > 1 else STEP_PASSES
@@ -600,7 +634,7 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
     fits = [f for f in fits if np.isfinite([f[0].cx, f[0].cy, f[0].r]).all() and np.isfinite(f[3]["rim_rms_px"])
             and np.hypot(f[0].cx - c.cx, f[0].cy - c.cy) <= limit and abs(f[0].r - c.r) <= limit]
     if not fits:
-        return detection
+        return None
     support = max(int(np.count_nonzero(f[2])) for f in fits)
     circle, pts, inl, facts = min((f for f in fits if np.count_nonzero(f[2]) >= RIM_MIN_SUPPORT * support),
                                   key=lambda f: f[3]["rim_rms_px"])
@@ -618,6 +652,17 @@ def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "li
                 circle = Circle(circle.cx, circle.cy, sharp.r)
         except ProcessingError:
             pass
+    return circle, pts, inl, facts
+
+
+def apply_rim_step(pixels: np.ndarray, detection: Detection, encoding: str = "linear") -> Detection:
+    """``detection`` with its circle refined by :func:`rim_step_circle` (edge points, inliers,
+    residual and blur width replaced by the step model's); unchanged when the model cannot be
+    fitted."""
+    refined = rim_step_circle(pixels, detection.circle, encoding)
+    if refined is None:
+        return detection
+    circle, pts, inl, facts = refined
     detection.circle = circle
     detection.edge_points, detection.inliers = pts, inl
     detection.residual_rms = facts["rim_rms_px"]

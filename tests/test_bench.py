@@ -71,6 +71,27 @@ def test_crop_conditions_table_splits_by_blur_and_size_and_counts_the_targets_me
     assert np.isfinite(float(rows["8-bit frame", "all (16)"].split("|")[3]))
 
 
+def test_crop_floor_starts_the_rim_step_stage_on_the_true_circle_and_drops_unfittable_captures():
+    """The benchmark's floor rows: the rim-step stage started on the truth of a pure step
+    (uniform environment, 0.7 px blur, noise) lands within 0.1 px of the centre and 0.5 % of the
+    radius on both images (measured 0.013 / 0.009 px, 0.21 / 0.33 %: the pure-step bias of a
+    blurred rim); a flat frame, where no step can be fitted, is dropped and counted."""
+    import numpy as np
+
+    from probetool.bench.crop import FLOOR, _floor_groups, make_capture
+
+    ball = make_capture(np.ones((64, 128, 3), np.float32), np.random.default_rng(1), width=480, height=360,
+                        radius=80.0, blur_px=0.7, noise=True)
+    flat = {"truth": (240.0, 180.0, 80.0), "frame": np.full((360, 480, 3), 0.5, np.float32),
+            "hdr": np.full((360, 480, 3), 0.2, np.float32)}
+    groups, dropped = _floor_groups([([{"blur": 0.7, "capture": ball}, {"blur": 0.0, "capture": flat}], {})])
+    kept, rows = groups[0]
+    assert dropped == 1 and len(kept) == 1 and kept[0]["capture"] is ball
+    for name in FLOOR:
+        (centre, radius, _), = rows[name]
+        assert centre < 0.1 and radius < 0.5, (name, centre, radius)
+
+
 def test_bootstrap_intervals_cover_the_true_statistics():
     """Percentile-bootstrap 90 % intervals of the median and p95, over 200 samples of 100
     exponential draws: they hold the population's values (ln 2 and ln 20) about 90 % of the

@@ -170,6 +170,42 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
     return rows
 
 
+FLOOR = ("probetool, rim-step stage from the true circle, 8-bit frame", "probetool, rim-step stage from the true circle, HDR")
+
+
+def _floor_groups(groups: list[tuple[list[dict], dict]]) -> tuple[list[tuple[list[dict], dict]], int]:
+    """The detector's last stage (:func:`~probetool.rim_step.rim_step_circle`) started on each
+    capture's true circle instead of its edge-point circle, 8-bit and HDR: what the rim-step model
+    gives when every earlier stage is perfect. Returns the groups of ``groups`` (cases, rows per
+    ``FLOOR`` name) reduced to the captures where the model could be fitted on both, and how many
+    captures were dropped."""
+    from probetool.circle_fit import Circle
+    from probetool.rim_step import rim_step_circle
+
+    out, dropped = [], 0
+    for cases, _ in groups:
+        kept, rows = [], {n: [] for n in FLOOR}
+        for case in cases:
+            cap = case["capture"]
+            cx, cy, r = cap["truth"]
+            errors = []
+            for image, encoding in ((cap["frame"], "display"), (cap["hdr"], "linear")):
+                t0 = time.perf_counter()
+                refined = rim_step_circle(image, Circle(cx, cy, r), encoding)
+                if refined is None:
+                    break
+                c = refined[0]
+                errors.append(_errors((c.cx, c.cy, c.r), cx, cy, r, time.perf_counter() - t0))
+            if len(errors) < 2:
+                dropped += 1
+                continue
+            kept.append(case)
+            for name, e in zip(FLOOR, errors):
+                rows[name].append(e)
+        out.append((kept, rows))
+    return out, dropped
+
+
 PHOTOMETRIC = ("probetool, HDR + photometric outline (calibrate-reflectance auto)",
                "probetool, HDR + photometric outline, detected circle kept where the calibration refuses")
 
@@ -510,6 +546,19 @@ def run(quick: bool, out_dir: Path) -> str:
               "footprint; the last column counts the four targets met).", ""]
     pooled = [(cases, rows), (size_cases, size_rows), (persp_cases, persp_rows)]
     lines += _conditions_table(pooled, names[:2])
+    floor, dropped = _floor_groups(pooled)
+    floor_p95 = {}
+    for n in FLOOR:
+        arr = np.asarray(_pooled(floor, n)[1])
+        floor_p95[n] = (_stats(arr[:, 0])[1], _stats(arr[:, 1])[1])
+    lines += ["", f"The same captures with the detector's last stage alone, the rim-step model started on the true "
+              f"circle instead of the edge-point circle, as if every earlier stage were perfect ({total - dropped} "
+              f"captures; on {dropped} the model could not be fitted on one of the two images and the start would be "
+              "kept). Centre / radius error at p95 over all of them: "
+              + "; ".join(f"{n.split(', ')[-1]} {c:.3f} px / {r:.3f} %" for n, (c, r) in floor_p95.items())
+              + f" (targets {TARGETS[1]:g} px / {TARGETS[3]:g} %). What the detector misses beyond these rows is "
+              "the earlier stages' (the start); what these rows miss is the rim model's.", ""]
+    lines += _conditions_table(floor, FLOOR)
     lines += ["", _pooled_uncertainty(pooled, names[:2])]
     lines += ["", _uncertainty_calibration(pooled, names[:2])]
     ratio = summary[names[0]][2] / max(summary[names[2]][2], 1e-9)
