@@ -88,7 +88,7 @@ from probetool.circle_fit import Circle, fit_circle_algebraic, fit_circle_geomet
 from probetool.errors import InputError, ProcessingError
 from probetool.log import info, warn
 from probetool.radial_profiles import as_float_pixels, luminance, profile_samples
-from probetool.rim_step import apply_rim_step, blur_sensitivity, step_fit_scale
+from probetool.rim_step import DISPLAY_CLIP, apply_rim_step, blur_sensitivity, step_fit_scale
 
 
 WORK_SIZE = 768
@@ -177,7 +177,9 @@ class Detection:
     ``frame_fraction`` the fraction of the circumference inside the frame (< 1: the ball is
     cut by the frame edge); ``candidates`` the other scored circles, best first;
     ``center_uncertainty_px`` and ``radius_uncertainty_px`` the standard errors (pixels) of the
-    centre and the radius (:func:`set_uncertainty`, which :func:`detect_ball` calls).
+    centre and the radius (:func:`set_uncertainty`, which :func:`detect_ball` calls);
+    ``clipped_background_fraction`` the fraction of the rim whose background is clipped (8-bit
+    frames only: :func:`note_clipped_background`).
     """
 
     circle: Circle
@@ -195,6 +197,7 @@ class Detection:
     rim_sigma_px: float | None = None
     center_uncertainty_px: float | None = None
     radius_uncertainty_px: float | None = None
+    clipped_background_fraction: float | None = None
     candidates: list["Detection"] = field(default_factory=list, repr=False)
 
     def uncertainty_text(self, of: str = "center") -> str:
@@ -947,6 +950,7 @@ def detect_ball(pixels: np.ndarray, *, min_radius: float | None = None, max_radi
         best = _shifted(_rim_step_or_bright_side(region[0], _shifted(best, -x0, -y0), floor=floor, log_small=log_small,
                                                  scale=scale, encoding=encoding, origin=(x0, y0)), x0, y0)
     set_uncertainty(best, region[0], encoding, region[1:])
+    note_clipped_background(best, region[0], encoding, region[1:])
     elapsed = time.perf_counter() - start_time
     best.candidates = distinct[1:]
     best.seconds = elapsed
@@ -998,6 +1002,54 @@ def set_uncertainty(detection: Detection, pixels: np.ndarray, encoding: str = "l
     radius = np.hypot(radius, shift[1])  # NaN without the shift: the jackknife alone misses most of it
     detection.center_uncertainty_px = float(centre) if np.isfinite(centre) else None
     detection.radius_uncertainty_px = float(radius) if np.isfinite(radius) else None
+    return detection
+
+
+CLIPPED_BACKGROUND_WARN = 0.5
+"""Warn when the background is clipped beside at least this fraction of the rim (8-bit frames).
+Over the 98 8-bit benchmark frames, the 8 with half or more of the rim against clipped background
+had radius errors of 0.55 % at the median (4 of them over 0.5 %), the other 90 0.10 %
+(benchmark, 2026-12)."""
+
+CLIPPED_BACKGROUND_BAND_PX = (2.0, 5.0)
+"""Where the background beside the rim is read: this far outside the circle (pixels)."""
+
+
+def clipped_background_fraction(pixels: np.ndarray, circle: Circle, n_angles: int = 180) -> float | None:
+    """The fraction of the rim, among ``n_angles`` directions with background in the frame, where
+    most of the background ``CLIPPED_BACKGROUND_BAND_PX`` outside ``circle`` is clipped (display
+    luminance ≥ ``DISPLAY_CLIP``, what the rim-step model censors); None when no direction has
+    background in the frame."""
+    lo, hi = CLIPPED_BACKGROUND_BAND_PX
+    lum, radii, _, in_frame = profile_samples(pixels, circle, hi, n_angles)
+    band = (radii - circle.r >= lo) & (radii - circle.r <= hi)
+    seen = in_frame[:, band].sum(axis=1)
+    clipped = ((lum[:, band] >= DISPLAY_CLIP) & in_frame[:, band]).sum(axis=1)
+    counted = seen > 0
+    if not counted.any():
+        return None
+    return float(np.mean(clipped[counted] > 0.5 * seen[counted]))
+
+
+def note_clipped_background(detection: Detection, pixels: np.ndarray, encoding: str = "linear",
+                            origin: tuple[float, float] = (0.0, 0.0)) -> Detection:
+    """``detection`` with ``clipped_background_fraction`` set (None on linear pixels), and a
+    warning when it reaches ``CLIPPED_BACKGROUND_WARN``; ``pixels`` the frame, or a region of
+    it whose top-left corner lies at ``origin``.
+
+    Where the background beside the rim is clipped, the rim-step model has only the ball's
+    side of the step, and the step's height, which trades against its position, is unknown:
+    those profiles are left out (:mod:`probetool.rim_step`), and the circle rests on the rest
+    of the rim, or on the edge points alone.
+    """
+    detection.clipped_background_fraction = None
+    if encoding != "display":
+        return detection
+    fraction = clipped_background_fraction(pixels, _shifted(detection.circle, -origin[0], -origin[1]))
+    detection.clipped_background_fraction = fraction
+    if fraction is not None and fraction >= CLIPPED_BACKGROUND_WARN:
+        warn("the background beside %.0f%% of the rim is clipped, so the circle is less certain there; "
+             "detect on a darker bracket or on the merged HDR image", 100.0 * fraction)
     return detection
 
 

@@ -92,6 +92,19 @@ def test_crop_floor_starts_the_rim_step_stage_on_the_true_circle_and_drops_unfit
         assert centre < 0.1 and radius < 0.5, (name, centre, radius)
 
 
+def test_crop_clipping_sentence_splits_the_8bit_detections_by_the_warning():
+    """Fractions 1.0 and 0.5 are warned about (the threshold is inclusive); 0.2 and an unknown
+    fraction (no detection) are not."""
+    from probetool.bench.crop import _clipping_text
+
+    name = "probetool, 8-bit frame"
+    cases = [{"clipped": {("display", True): f}} for f in (1.0, 0.5, 0.2, None)]
+    rows = [(0.1, 0.8, 0.0), (0.1, 0.4, 0.0), (0.1, 0.1, 0.0), (float("inf"), float("inf"), 0.0)]
+    text = _clipping_text([(cases, {name: rows})], name)
+    assert "warned 2: radius error median 0.600 %, 1 over 0.5 %" in text
+    assert "not warned 2: radius error median inf %, 1 over 0.5 %" in text
+
+
 def test_bootstrap_intervals_cover_the_true_statistics():
     """Percentile-bootstrap 90 % intervals of the median and p95, over 200 samples of 100
     exponential draws: they hold the population's values (ln 2 and ln 20) about 90 % of the

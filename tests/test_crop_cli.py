@@ -114,6 +114,19 @@ def test_brackets_are_cropped_with_one_detection(run_cli, tmp_path):
     assert ball["reflectance_applied"] is False  # display-encoded: resampled, not divided
 
 
+def test_a_clipped_background_is_reported_and_warned_about(run_cli, tmp_path):
+    """An 8-bit PNG of a ball against a background clipped all round: the warning goes to
+    stderr, the fraction to --json, detected or with --circle; the crop still succeeds."""
+    hdr = render_ortho_ball(320, 240, 160.4, 120.3, 60.0, background=np.full((240, 320, 3), 4.0))
+    shot = tmp_path / "bright.png"
+    write_image(shot, np.clip(hdr, 0, 1) ** (1 / 2.2))
+    for extra in ((), ("--circle", "160,120,60")):
+        code, stdout, err = run_cli("--json", "crop", shot, "-o", tmp_path / "ball.png", *extra)
+        assert code == 0, err
+        assert "background beside 100% of the rim is clipped" in err
+        assert json.loads(stdout)["ball"]["clipped_background_fraction"] == 1.0
+
+
 def test_chain_after_synth_crops_image_and_brackets(run_cli, tmp_path):
     from conftest import shared_data
 

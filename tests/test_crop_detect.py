@@ -212,6 +212,24 @@ def test_no_ball_is_a_clear_error():
         bd.detect_ball(img)
 
 
+@pytest.mark.parametrize("background,clipped", [(4.0, True), (0.25, False)])
+def test_a_clipped_background_beside_the_rim_is_measured_and_warned_about(caplog, background, clipped):
+    """An 8-bit frame of a ball against a flat background: clipped (linear 4, encoded to 1.0)
+    all round, or well exposed. The fraction of the rim with clipped background is 1 or 0, a
+    warning names it only when it is at least half, and linear pixels have no clip level."""
+    from probetool.color import srgb_encode
+
+    linear = render_ortho_ball(320, 240, 160.4, 120.3, 60.0, background=np.full((240, 320, 3), background))
+    frame = np.clip(srgb_encode(np.clip(linear, 0.0, 1.0)), 0.0, 1.0).astype(np.float32)
+    with caplog.at_level(logging.WARNING, logger="probetool"):
+        d = bd.detect_ball(frame, encoding="display")
+    assert np.hypot(d.circle.cx - 160.4, d.circle.cy - 120.3) < 1.0 and abs(d.circle.r - 60.0) < 1.0, d.circle
+    assert d.clipped_background_fraction == (1.0 if clipped else 0.0)
+    assert d.summary()["clipped_background_fraction"] == d.clipped_background_fraction
+    assert any("background beside 100% of the rim is clipped" in r.getMessage() for r in caplog.records) == clipped
+    assert bd.note_clipped_background(d, frame, "linear").clipped_background_fraction is None
+
+
 def test_black_image_is_an_input_error():
     with pytest.raises(InputError):
         bd.detect_ball(np.zeros((100, 100, 3), np.float32))

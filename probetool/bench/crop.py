@@ -142,7 +142,8 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
     """Errors per method: ``names`` = (8-bit, HDR[, peer]); ``ablation`` the same detector
     without the final blurred-step rim model (the previous method), side by side. Each
     detection is also kept in ``case["found"][encoding, step_model]`` (the sensitivity row
-    reuses the unperturbed HDR ones), its (centre, radius) uncertainty in ``case["uncertainty"]``."""
+    reuses the unperturbed HDR ones), its (centre, radius) uncertainty in ``case["uncertainty"]``
+    and its clipped-background fraction in ``case["clipped"]``."""
     from probetool import ball_detect
 
     rows = {n: [] for n in (*names[:2], *ablation, *names[2:])}
@@ -157,11 +158,13 @@ def _detect_rows(cases: list[dict], names: tuple[str, ...], ablation: tuple[str,
                 det = ball_detect.detect_ball(image, encoding=encoding, step_model=step_model)
                 found = (det.circle.cx, det.circle.cy, det.circle.r)
                 spread = (det.center_uncertainty_px, det.radius_uncertainty_px)
+                clipped = det.clipped_background_fraction
             except ProbeError:  # a miss counts as a miss, not a crash of the benchmark
-                found, spread = None, (None, None)
+                found, spread, clipped = None, (None, None), None
             rows[name].append(_errors(found, cx, cy, r, time.perf_counter() - t0))
             case.setdefault("found", {})[encoding, step_model] = found
             case.setdefault("uncertainty", {})[encoding, step_model] = spread
+            case.setdefault("clipped", {})[encoding, step_model] = clipped
         if len(names) > 2:
             t1 = time.perf_counter()
             frame = cap["frame"]
@@ -486,6 +489,25 @@ def _uncertainty_calibration(groups: list[tuple[list[dict], dict]], names: tuple
             "of radius errors would lie within 1×, 2× and 3×.")
 
 
+def _clipping_text(groups: list[tuple[list[dict], dict]], name: str) -> str:
+    """The 8-bit detections (method ``name``) split by the clipped-background warning of
+    :func:`~probetool.ball_detect.note_clipped_background`."""
+    from probetool.ball_detect import CLIPPED_BACKGROUND_WARN
+
+    cases, rows = _pooled(groups, name)
+    fraction = np.array([np.nan if c["clipped"]["display", True] is None else c["clipped"]["display", True] for c in cases])
+    radius = np.array([row[1] for row in rows])
+    warned = fraction >= CLIPPED_BACKGROUND_WARN
+    parts = []
+    for label, sel in (("warned", warned), ("not warned", ~warned)):
+        if sel.any():
+            parts.append(f"{label} {sel.sum()}: radius error median {np.median(radius[sel]):.3f} %, "
+                         f"{np.count_nonzero(radius[sel] > TARGETS[3])} over {TARGETS[3]:g} %")
+    return (f"Clipped background (8-bit frames): the detector warns when the background beside at least "
+            f"{100 * CLIPPED_BACKGROUND_WARN:.0f} % of the rim is clipped, where the rim-step model has only the ball's "
+            "side of the step; " + "; ".join(parts) + ".")
+
+
 def _errors(found, cx: float, cy: float, r: float, seconds: float) -> tuple[float, float, float]:
     if found is None:
         return np.inf, np.inf, seconds
@@ -561,6 +583,7 @@ def run(quick: bool, out_dir: Path) -> str:
     lines += _conditions_table(floor, FLOOR)
     lines += ["", _pooled_uncertainty(pooled, names[:2])]
     lines += ["", _uncertainty_calibration(pooled, names[:2])]
+    lines += ["", _clipping_text(pooled, names[0])]
     ratio = summary[names[0]][2] / max(summary[names[2]][2], 1e-9)
     lines += ["", f"Speed ratio probetool / OpenCV Hough (median time, same run): {ratio:.2f}×. "
               f"Targets: centre ≤ {TARGETS[0]:g} px and radius ≤ {TARGETS[2]:g} % at the median, "

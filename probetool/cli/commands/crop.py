@@ -75,6 +75,9 @@ def command(inputs, output, circle_text, no_refine, size, margin, debug_png, cam
     --json), from the scatter of the rim over its sectors and from how far the circle
     moves when the rim's blur width is taken a little smaller or larger. A soft rim on
     a small ball is the least certain: refocus on the ball or fill more of the frame.
+    On an 8-bit frame, a warning says when the background beside half the rim or more
+    is clipped (clipped_background_fraction in --json): the rim cannot be located as
+    precisely there, so detect on a darker bracket or on the merged HDR image.
 
     \b
     Examples:
@@ -206,6 +209,7 @@ def _detect(image, circle_values, no_refine):
     pixels = image.rgb()
     detection = ball_detect.refine_circle(pixels, circle, encoding=encoding)
     ball_detect.set_uncertainty(detection, pixels, encoding)
+    ball_detect.note_clipped_background(detection, pixels, encoding)
     detection.method = "given+radial-fit"
     return detection
 
