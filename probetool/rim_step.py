@@ -598,18 +598,21 @@ def rim_step_circle(pixels: np.ndarray, start: Circle, encoding: str = "linear"
     centre, edge points and residual stay those of the fit).
 
     The growths cannot mend an edge-point circle that is off to one side. On the 8-bit frame of
-    size-range capture #28 (r = 283 px, 1.5 px defocus) clipped sky leaves edge points on
-    one side only, 3–5 px inside the rim on the right and 4–6 px outside it on the left, and
-    the circle ends 5.5 px off (0.14 px on the HDR image, whose edge points go all round). On
-    that capture three other searches were tried, and none was accepted: a ±6 px search and
-    a search extended outward by the largest growth end 2.6–4.3 px off (one to three passes);
-    the circle that maximises the profiles' summed log likelihood ratio over ±8 px ends 2.9 px
-    off (HDR 3.7 px), because the reflected edges score higher than the rim.
-    From the true circle the edge points' RMS is larger (0.72 against 0.61 px), so the RMS
-    choice would not pick it either. Started on the true circle, this stage still misses the
-    p95 targets at 1.5 px defocus on balls under 150 px (``docs/benchmarks/crop.md``, the
-    rows "from the true circle"): that part of the error is the rim model's, not the
-    search's.
+    size-range capture #28 (r = 283 px, 1.5 px defocus) clipped sky leaves no edge points on
+    the upper left, about a third of the rim; on the right they lie 3–5 px inside the rim, on
+    the left 4–6 px outside it, and the circle ends 5.5 px off (0.14 px on the HDR image, whose
+    edge points go all round). On that capture three other searches were tried, and none was
+    accepted: a ±6 px search and a search extended outward by the largest growth end 2.6–4.3 px
+    off (one to three passes); the circle that maximises the profiles' summed log likelihood
+    ratio over ±8 px ends 2.9 px off (HDR 3.7 px), because the reflected edges score higher
+    than the rim. From the true circle the edge points' RMS is larger (0.72 against 0.61 px),
+    so the RMS choice would not pick it either. Running the stage a second time from its own
+    circle (σ estimated again about a better circle) was worse over the 98 benchmark captures:
+    HDR centre 0.161 / 1.006 → 0.205 / 1.011 px and radius 0.085 / 0.960 → 0.114 / 0.961 %
+    (median / p95), 8-bit radius p95 1.106 → 1.263 % (2026-12). Started on the true circle,
+    this stage still misses the p95 targets at 1.5 px defocus on balls under 150 px
+    (``docs/benchmarks/crop.md``, the rows "from the true circle"): that part of the error is
+    the rim model's, not the search's.
     """
     if encoding not in ("linear", "display"):
         raise InputError(f"unknown pixel encoding {encoding!r} (linear or display)")

@@ -495,7 +495,8 @@ def _clipping_text(groups: list[tuple[list[dict], dict]], name: str) -> str:
     from probetool.ball_detect import CLIPPED_BACKGROUND_WARN
 
     cases, rows = _pooled(groups, name)
-    fraction = np.array([np.nan if c["clipped"]["display", True] is None else c["clipped"]["display", True] for c in cases])
+    values = [c["clipped"]["display", True] for c in cases]
+    fraction = np.array([np.nan if v is None else v for v in values], dtype=float)
     radius = np.array([row[1] for row in rows])
     warned = fraction >= CLIPPED_BACKGROUND_WARN
     parts = []
