@@ -212,21 +212,27 @@ def test_no_ball_is_a_clear_error():
         bd.detect_ball(img)
 
 
-@pytest.mark.parametrize("background,clipped", [(4.0, True), (0.25, False)])
-def test_a_clipped_background_beside_the_rim_is_measured_and_warned_about(caplog, background, clipped):
-    """An 8-bit frame of a ball against a flat background: clipped (linear 4, encoded to 1.0)
-    all round, or well exposed. The fraction of the rim with clipped background is 1 or 0, a
-    warning names it only when it is at least half, and linear pixels have no clip level."""
+@pytest.mark.parametrize("clipped_left_of,fraction", [(320, 1.0), (0, 0.0), (130, 1 / 3), (190, 2 / 3)])
+def test_a_clipped_background_beside_the_rim_is_measured_and_warned_about(caplog, clipped_left_of, fraction):
+    """An 8-bit frame of a ball (r 60 px at x = 160.4) against a flat background, clipped
+    (linear 4, encoded to 1.0) left of a vertical line and well exposed right of it: all, none,
+    a third or two thirds of the rim against clipped background. The fraction is measured to
+    0.03 (measured 1, 0, 0.339, 0.650), a warning names it only from half, and linear pixels
+    have no clip level. The circle stays within 1 px (at two thirds clipped it is off by the
+    most: 0.79 px in the centre, +0.77 px in the radius)."""
     from probetool.color import srgb_encode
 
-    linear = render_ortho_ball(320, 240, 160.4, 120.3, 60.0, background=np.full((240, 320, 3), background))
+    background = np.full((240, 320, 3), 0.25)
+    background[:, :clipped_left_of] = 4.0
+    linear = render_ortho_ball(320, 240, 160.4, 120.3, 60.0, background=background)
     frame = np.clip(srgb_encode(np.clip(linear, 0.0, 1.0)), 0.0, 1.0).astype(np.float32)
     with caplog.at_level(logging.WARNING, logger="probetool"):
         d = bd.detect_ball(frame, encoding="display")
     assert np.hypot(d.circle.cx - 160.4, d.circle.cy - 120.3) < 1.0 and abs(d.circle.r - 60.0) < 1.0, d.circle
-    assert d.clipped_background_fraction == (1.0 if clipped else 0.0)
-    assert d.summary()["clipped_background_fraction"] == d.clipped_background_fraction
-    assert any("background beside 100% of the rim is clipped" in r.getMessage() for r in caplog.records) == clipped
+    assert d.clipped_background_fraction == pytest.approx(fraction, abs=0.03)
+    assert d.summary()["clipped_background_fraction"] == round(d.clipped_background_fraction, 6)
+    warned = any("of the rim is clipped" in r.getMessage() for r in caplog.records)
+    assert warned == (fraction >= bd.CLIPPED_BACKGROUND_WARN)
     assert bd.note_clipped_background(d, frame, "linear").clipped_background_fraction is None
 
 
