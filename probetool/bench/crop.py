@@ -193,12 +193,11 @@ def _floor_groups(groups: list[tuple[list[dict], dict]]) -> tuple[list[tuple[lis
             cx, cy, r = cap["truth"]
             errors = []
             for image, encoding in ((cap["frame"], "display"), (cap["hdr"], "linear")):
-                t0 = time.perf_counter()
                 refined = rim_step_circle(image, Circle(cx, cy, r), encoding)
                 if refined is None:
                     break
                 c = refined[0]
-                errors.append(_errors((c.cx, c.cy, c.r), cx, cy, r, time.perf_counter() - t0))
+                errors.append(_errors((c.cx, c.cy, c.r), cx, cy, r, 0.0))  # not timed: not a method
             if len(errors) < 2:
                 dropped += 1
                 continue
@@ -570,17 +569,11 @@ def run(quick: bool, out_dir: Path) -> str:
     pooled = [(cases, rows), (size_cases, size_rows), (persp_cases, persp_rows)]
     lines += _conditions_table(pooled, names[:2])
     floor, dropped = _floor_groups(pooled)
-    floor_p95 = {}
-    for n in FLOOR:
-        arr = np.asarray(_pooled(floor, n)[1])
-        floor_p95[n] = (_stats(arr[:, 0])[1], _stats(arr[:, 1])[1])
     lines += ["", f"The same captures with the detector's last stage alone, the rim-step model started on the true "
               f"circle instead of the edge-point circle, as if every earlier stage were perfect ({total - dropped} "
               f"captures; on {dropped} the model could not be fitted on one of the two images and the start would be "
-              "kept). Centre / radius error at p95 over all of them: "
-              + "; ".join(f"{n.split(', ')[-1]} {c:.3f} px / {r:.3f} %" for n, (c, r) in floor_p95.items())
-              + f" (targets {TARGETS[1]:g} px / {TARGETS[3]:g} %). What the detector misses beyond these rows is "
-              "the earlier stages' (the start); what these rows miss is the rim model's.", ""]
+              "kept). What the detector misses beyond these rows is the earlier stages' (the start); what these "
+              "rows miss is the rim model's.", ""]
     lines += _conditions_table(floor, FLOOR)
     lines += ["", _pooled_uncertainty(pooled, names[:2])]
     lines += ["", _uncertainty_calibration(pooled, names[:2])]
